@@ -51,8 +51,7 @@ def min_variance_baseline(w: np.ndarray, g: np.ndarray, numerator: np.ndarray, r
     -------
     b : ndarray, shape (B, n, E)
     """
-    wg = w[..., None] * g
-    return _solve(np.matmul(wg.transpose(0, 2, 1), wg) / w.shape[1], numerator, ridge)
+    return _solve(_gram(w[..., None] * g), numerator, ridge)
 
 
 def _solve(A: np.ndarray, numerator: np.ndarray, ridge) -> np.ndarray:
@@ -113,30 +112,19 @@ def baselined_mean(
     if depth == 0:
         return np.matmul(w[:, None, :], h)[:, 0, :] / N
     folds = min(folds, N)  # a tiny memory is not split (each fold needs a sample)
-    E = h.shape[-1]
     n = g.shape[-1]
+    # every level of the baseline needs only w g; unsplit, it may replace g
+    wg = np.multiply(g, w[..., None], out=g if overwrite_g and folds == 1 else None)
     if folds == 1:
-        mean_wh = np.matmul(w[:, None, :], h)[:, 0, :]
         r = data_matched_ridge(w, n, ridge, shrinkage) if shrinkage else ridge
-        if depth == 1:  # everything below needs only w g, which may replace g
-            wg = np.multiply(g, w[..., None], out=g if overwrite_g else None)
-            wgT = wg.transpose(0, 2, 1)
-            numerator = np.matmul(wgT, w[..., None] * h) / N  # E_Q[w^2 g h]
-            b = _solve(np.matmul(wgT, wg) / N, numerator, r)
-            mean_wg = wg.sum(axis=1)[:, None, :]  # sum_i w_i g_i
-        else:
-            b = _fit(w, g, h, w[..., None] * g, depth, r, ridge, shrinkage)
-            mean_wg = np.matmul(w[:, None, :], g)
-        # mean_i w_i (h_i - b^T g_i) = mean(w h) - b^T mean(w g)
-        return (mean_wh - np.matmul(mean_wg, b)[:, 0, :]) / N
+        return _corrected_mean(w, wg, h, depth, _gram(wg), r)
     fold = np.arange(N) % folds
-    out = np.zeros((B, E))
-    wg = w[..., None] * g
+    out = np.zeros((B, h.shape[-1]))
     for k in range(folds):
         train = fold != k
-        wt = w[:, train]
+        wt, wgt = w[:, train], wg[:, train]
         r = data_matched_ridge(wt, n, ridge, shrinkage) if shrinkage else ridge  # training fold only
-        b = _fit(wt, g[:, train], h[:, train], wg[:, train], depth, r, ridge, shrinkage)
+        b, _ = _baseline(wt, wgt, h[:, train], depth, _gram(wgt), r)
         test = ~train
         corrected = h[:, test] - np.matmul(g[:, test], b)
         out += np.matmul(w[:, None, test], corrected)[:, 0, :]
@@ -169,17 +157,34 @@ def data_matched_ridge(w: np.ndarray, n: int, ridge: float, shrinkage: float) ->
     return ridge + shrinkage * n / ess2
 
 
-def _fit(w, g, h, wg, depth, r, ridge, shrinkage):
-    """Baseline b (B, n, E) whose numerator E_Q[w^2 g h] is estimated at ``depth - 1``.
+def _gram(wg: np.ndarray) -> np.ndarray:
+    """E_Q[w^2 g g^T] from w g of shape (B, N, n); shape (B, n, n).  Shared by every level."""
+    return np.matmul(wg.transpose(0, 2, 1), wg) / wg.shape[1]
 
-    ``r`` is the ridge of this solve; (``ridge``, ``shrinkage``) are passed down to
-    the nested estimate of the numerator, on the same samples.
+
+def _baseline(w, wg, h, depth, A, r):
+    """The baseline b of eq. 4.2 and sum_i w_i g_i, shapes (B, n, E) and (B, n).
+
+    b = (A + ridge)^{-1} E_Q[w^2 g h], its numerator estimated with ``depth - 1``
+    levels of baseline.  All levels regress on the same scores with the same weights,
+    so they share the matrix ``A`` (:func:`_gram`) and the relative ridge ``r``.
     """
-    B, N, n = g.shape
-    E = h.shape[-1]
-    if depth == 1:  # E_Q[w^2 g h] directly: (wg)^T (w h)
-        numerator = np.matmul(wg.transpose(0, 2, 1), w[..., None] * h) / N
+    B, N, E = h.shape
+    rhs = np.empty((B, N, E + 1))  # one product gives sum w^2 g h (E columns) and sum w g
+    np.multiply(w[..., None], h, out=rhs[..., :E])
+    rhs[..., E] = 1.0
+    both = np.matmul(wg.transpose(0, 2, 1), rhs)
+    if depth == 1:
+        numerator = both[..., :E] / N
     else:  # f_i = w_i g_i h_i^T, so that E_Q[w^2 g h] = E_Q[w f], itself baselined
+        n = wg.shape[-1]
         f = (wg[..., :, None] * h[..., None, :]).reshape(B, N, n * E)
-        numerator = baselined_mean(w, g, f, depth - 1, ridge, 1, shrinkage=shrinkage).reshape(B, n, E)
-    return _solve(np.matmul(wg.transpose(0, 2, 1), wg) / N, numerator, r)  # eq. 4.2, wg given
+        numerator = _corrected_mean(w, wg, f, depth - 1, A, r).reshape(B, n, E)
+    return _solve(A, numerator, r), both[..., E]
+
+
+def _corrected_mean(w, wg, h, depth, A, r):
+    """(1/N) sum_i w_i (h_i - b^T g_i) with a ``depth``-level baseline; shape (B, E)."""
+    b, sum_wg = _baseline(w, wg, h, depth, A, r)
+    # mean_i w_i (h_i - b^T g_i) = mean(w h) - b^T mean(w g)
+    return (np.matmul(w[:, None, :], h)[:, 0, :] - np.matmul(sum_wg[:, None, :], b)[:, 0, :]) / w.shape[1]

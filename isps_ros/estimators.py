@@ -141,7 +141,11 @@ def log_ess(log_w: np.ndarray, axis: int = -1) -> np.ndarray:
 def normalized_weights(log_w: np.ndarray, axis: int = -1) -> np.ndarray:
     """w~ = w / mean(w) computed stably from log weights (mean 1 along ``axis``)."""
     n = log_w.shape[axis]
-    return np.exp(log_w - logsumexp(log_w, axis=axis, keepdims=True) + np.log(n))
+    # logsumexp's own shift by the maximum, with one exp instead of two (this is hot)
+    top = np.max(log_w, axis=axis, keepdims=True)
+    top = np.where(np.isfinite(top), top, 0.0)
+    e = np.exp(log_w - top)
+    return e * (n / np.sum(e, axis=axis, keepdims=True))
 
 
 @dataclass
@@ -251,11 +255,13 @@ class ReturnEstimator:
         self._step_rewards_tm = np.ascontiguousarray(self._step_rewards.T)
         self._step_min = self._step_rewards.min(axis=0)
         self._step_max = self._step_rewards.max(axis=0)
-        # time-major copies (T, N, .) so per-step batches need no transposes
-        self._states_tm = np.ascontiguousarray(arr.states.transpose(1, 0, 2))
-        self._actions_tm = np.ascontiguousarray(arr.actions.transpose(1, 0, 2))
+        # time-major copies (T, N, .) so per-step batches need no transposes; read-only
+        # and owning their data, so a policy may memoise what it derives from them
+        self._states_tm = _frozen(arr.states.transpose(1, 0, 2))
+        self._actions_tm = _frozen(arr.actions.transpose(1, 0, 2))
         self._mask_tm = np.ascontiguousarray(arr.mask.T)
         self._pad_tm = ~self._mask_tm
+        self._any_pad = bool(self._pad_tm.any())
         return self
 
     # -- log weights ---------------------------------------------------------------------------
@@ -269,16 +275,22 @@ class ReturnEstimator:
             Return ``log P(tau_{1:t}; theta) - log Q(tau_{1:t})`` for every step.
         """
         batch, single = as_theta_batch(theta, self.policy.n_params)
-        arr = self._arr
-        lp = np.cumsum(self.policy.trajectory_log_prob(batch, arr.states, arr.actions, arr.mask), axis=-1)
-        out = lp - self._log_q_prefix if prefix else lp[..., -1] - self._log_q_prefix[:, -1]
+        if prefix:
+            out = self._log_w_tm(batch).transpose(0, 2, 1)
+        else:
+            out = self._step_log_prob_tm(batch).sum(axis=1) - self._log_q_prefix_tm[-1]
         return out[0] if single else out
+
+    def _step_log_prob_tm(self, batch: np.ndarray) -> np.ndarray:
+        """log pi_theta(u_it | s_it), time-major, 0 at padded steps; shape (K, T, N)."""
+        lp = self.policy.log_prob(batch, self._states_tm, self._actions_tm)
+        if self._any_pad:
+            lp[:, self._pad_tm] = 0.0  # not a product: -inf * 0 would be nan
+        return lp
 
     def _log_w_tm(self, batch: np.ndarray) -> np.ndarray:
         """Time-major prefix log ratios, shape (K, T, N)."""
-        lp = self.policy.log_prob(batch, self._states_tm, self._actions_tm)
-        np.copyto(lp, 0.0, where=self._pad_tm)  # not a product: -inf * 0 would be nan
-        np.cumsum(lp, axis=1, out=lp)
+        lp = _prefix_sum(self._step_log_prob_tm(batch), axis=1)
         lp -= self._log_q_prefix_tm
         return lp
 
@@ -301,9 +313,14 @@ class ReturnEstimator:
 
     def _trajectory_scores(self, theta: np.ndarray) -> np.ndarray:
         """Whole-trajectory scores grad log P(tau_i; theta), shape (N, n)."""
+        return self._step_scores_tm(theta).sum(axis=0)
+
+    def _step_scores_tm(self, theta: np.ndarray) -> np.ndarray:
+        """grad log pi_theta(u_it | s_it), time-major, 0 at padded steps; shape (T, N, n)."""
         g = self.policy.grad_log_prob(theta, self._states_tm, self._actions_tm)
-        np.copyto(g, 0.0, where=self._pad_tm[..., None])
-        return g.sum(axis=0)
+        if self._any_pad:
+            g[self._pad_tm] = 0.0
+        return g
 
     def _scores(self, theta: np.ndarray, out: np.ndarray | None = None) -> np.ndarray:
         """Prefix scores grad log P(tau_{i,1:t}; theta), time-major, shape (T, N, n).
@@ -311,9 +328,7 @@ class ReturnEstimator:
         The policy methods treat their first two axes alike, so they are called on
         the time-major arrays directly.
         """
-        g = self.policy.grad_log_prob(theta, self._states_tm, self._actions_tm)
-        np.copyto(g, 0.0, where=self._pad_tm[..., None])
-        return np.cumsum(g, axis=0, out=out)
+        return _prefix_sum(self._step_scores_tm(theta), axis=0, out=out)
 
     # -- U_hat ---------------------------------------------------------------------------------
     #: thetas per internal batch: bounds the (chunk, T, N, n) score arrays
@@ -444,6 +459,29 @@ class ReturnEstimator:
         u = self.evaluate(pts).u_hat
         centre = u_center if u_center is not None else float(u[n])
         return (u[:n] - centre) / h, centre
+
+
+def _prefix_sum(a: np.ndarray, axis: int, out: np.ndarray | None = None) -> np.ndarray:
+    """``np.cumsum(a, axis, out=out)`` (``out=None``: in place) as a loop over slabs.
+
+    numpy's cumsum along a leading axis of a large array is about 3x slower than
+    adding whole slabs (hot: scores and log ratios of every evaluation).
+    """
+    out = a if out is None else out
+    src = np.moveaxis(a, axis, 0)
+    dst = np.moveaxis(out, axis, 0)
+    if out is not a:
+        np.copyto(dst[0], src[0])
+    for t in range(1, src.shape[0]):
+        np.add(dst[t - 1], src[t], out=dst[t])
+    return out
+
+
+def _frozen(a: np.ndarray) -> np.ndarray:
+    """A read-only C-contiguous copy of ``a`` that owns its data."""
+    out = np.array(a, dtype=float, order="C", copy=True)
+    out.setflags(write=False)
+    return out
 
 
 def _weights(log_w: np.ndarray, weighting: str) -> np.ndarray:

@@ -252,6 +252,50 @@ def test_data_splitting_fits_each_fold_on_the_other_folds_only():
     assert got[0, 0] == pytest.approx(want / N, rel=1e-12)
 
 
+@pytest.mark.parametrize("folds", [1, 3])
+def test_recursive_baseline_is_the_nested_formula_written_out(folds):
+    # depth 2 (Section 4): the numerator E_Q[w^2 g h] = E_Q[w f], f_i = w_i g_i h_i, is itself
+    # estimated with a minimum-variance baseline b1 on the same samples; b = A^-1 that estimate
+    from isps_ros.baselines import data_matched_ridge
+
+    rng = np.random.default_rng(11)
+    B, N, n = 2, 12, 3
+    w = rng.gamma(1.5, size=(B, N))
+    g = rng.normal(size=(B, N, n))
+    h = rng.normal(size=(B, N, 1)) + g[..., :1] - g[..., 1:2] ** 2
+
+    def solve(A, rhs, r):
+        return np.linalg.solve(A + (r * np.trace(A) / n + np.finfo(float).tiny ** 0.5) * np.eye(n), rhs)
+
+    got = baselined_mean(w, g, h, depth=2, ridge=1e-3, folds=folds, shrinkage=10.0)
+    for j in range(B):
+        want = 0.0
+        for k in range(folds):
+            tr = np.arange(N) % folds != k if folds > 1 else np.ones(N, bool)
+            te = ~tr if folds > 1 else tr
+            wt, gt, ht = w[j, tr], g[j, tr], h[j, tr, 0]
+            r = data_matched_ridge(wt[None], n, 1e-3, 10.0)[0]
+            A = np.einsum("i,ia,ib->ab", wt**2, gt, gt) / tr.sum()
+            f = (wt * ht)[:, None] * gt  # (N_train, n)
+            b1 = solve(A, np.einsum("i,ia,ib->ab", wt**2, gt, f) / tr.sum(), r)  # (n, n)
+            numerator = np.mean(wt[:, None] * (f - gt @ b1), axis=0)
+            b = solve(A, numerator, r)
+            want += np.sum(w[j, te] * (h[j, te, 0] - g[j, te] @ b))
+        assert got[j, 0] == pytest.approx(want / N, rel=1e-10)
+
+
+def test_prefix_sum_is_cumsum():
+    from isps_ros.estimators import _prefix_sum
+
+    a = np.random.default_rng(2).normal(size=(3, 5, 4))
+    for axis in range(3):
+        want = np.cumsum(a, axis=axis)
+        np.testing.assert_allclose(_prefix_sum(a.copy(), axis), want, rtol=1e-14, atol=1e-14)
+        out = np.empty_like(a)
+        assert _prefix_sum(a, axis, out=out) is out
+        np.testing.assert_allclose(out, want, rtol=1e-14, atol=1e-14)
+
+
 def test_plain_is_is_never_clipped_and_underflowing_weights_give_no_nan():
     mem = memory_from(SAMPLERS, 20, np.random.default_rng(0), T=2)
     far = np.array([6.0, -3.0])  # every ratio underflows under plain IS

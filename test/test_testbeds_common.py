@@ -76,3 +76,31 @@ def test_log_prob_batch_of_thetas_equals_one_at_a_time(name):
     assert lp.shape == (4,) + r.mask.shape
     for k in range(4):
         np.testing.assert_allclose(lp[k], tb.policy.log_prob(thetas[k], r.states, r.actions), rtol=1e-12)
+
+
+@pytest.mark.parametrize("name", ["cartpole", "acrobot"])
+def test_feature_memo_serves_only_frozen_arrays(name):
+    # the estimators evaluate the same stored states under many thetas; features of a frozen
+    # (read-only, data-owning) array are memoised, any other array is recomputed every call
+    import pickle
+
+    tb = make(name)
+    roll = tb.rollout(THETAS[name], 4, np.random.default_rng(3))
+    pol, theta = tb.policy, THETAS[name]
+    states = roll.states.copy()
+    fresh = pol.log_prob(theta, states, roll.actions)
+    states *= 1.01  # mutated in place: a writable array must not be served from a memo
+    changed = pol.log_prob(theta, states, roll.actions)
+    assert not np.allclose(changed, fresh)
+    np.testing.assert_array_equal(changed, type(pol)().log_prob(theta, states.copy(), roll.actions))
+    frozen = states.copy()
+    frozen.setflags(write=False)
+    for _ in range(2):  # second call: from the memo
+        np.testing.assert_array_equal(pol.log_prob(theta, frozen, roll.actions), changed)
+        np.testing.assert_array_equal(pol.grad_log_prob(theta, frozen, roll.actions),
+                                      type(pol)().grad_log_prob(theta, states, roll.actions))
+    assert any(ref is frozen for ref, *_ in pol._memo)
+    view = frozen[1:]  # read-only but not owning its data: not memoised
+    pol.log_prob(theta, view, roll.actions[1:])
+    assert not any(ref is view for ref, *_ in pol._memo)
+    assert "_memo" not in pickle.loads(pickle.dumps(pol)).__dict__

@@ -156,10 +156,38 @@ class FeatureGaussianPolicy(Policy):
         batch, single = as_theta_batch(theta, self.n_params)
         return batch[:, :-1], batch[:, -1], single
 
+    #: how many immutable state arrays keep their features memoised
+    memo_size = 2
+
+    def _phi_offset(self, states: np.ndarray) -> tuple[np.ndarray, np.ndarray | float]:
+        """phi(s) and offset(s), memoised for immutable arrays.
+
+        The estimators evaluate the same stored states under hundreds of thetas per
+        search; the features do not depend on theta.  An array counts as immutable
+        when it owns its data and is read-only (``ReturnEstimator`` makes its
+        time-major copies so); any other array is recomputed every call.
+        """
+        frozen = states.base is None and not states.flags.writeable
+        memo = self.__dict__.setdefault("_memo", [])
+        if frozen:
+            for ref, phi, off in memo:
+                if ref is states:
+                    return phi, off
+        phi, off = self.features(states), self.offset(states)
+        if frozen:
+            memo.insert(0, (states, phi, off))
+            del memo[self.memo_size :]
+        return phi, off
+
+    def __getstate__(self):
+        state = self.__dict__.copy()
+        state.pop("_memo", None)  # a cache, not state: never pickled
+        return state
+
     def log_prob(self, theta, states, actions):
         K, sigma_p, single = self._split(theta)
-        phi = self.features(states)
-        mean = self.offset(states) + np.einsum("kf,mtf->kmt", K, phi)
+        phi, off = self._phi_offset(states)
+        mean = off + np.einsum("kf,mtf->kmt", K, phi)
         sigma = positive_sigma(sigma_p)[:, None, None]
         lp = gaussian_log_prob(actions[None, ..., 0] - mean, sigma)
         return lp[0] if single else lp
@@ -167,11 +195,12 @@ class FeatureGaussianPolicy(Policy):
     def grad_log_prob(self, theta, states, actions):
         K, sigma_p, _ = self._split(theta)
         K, sigma_p = K[0], sigma_p[0]
-        phi = self.features(states)
-        mean = self.offset(states) + phi @ K
-        d_mean, d_sigma = gaussian_score(actions[..., 0] - mean, positive_sigma(sigma_p))
-        d_sp = d_sigma * d_positive_sigma(sigma_p)
-        return np.concatenate([d_mean[..., None] * phi, d_sp[..., None]], axis=-1)
+        phi, off = self._phi_offset(states)
+        d_mean, d_sigma = gaussian_score(actions[..., 0] - (off + phi @ K), positive_sigma(sigma_p))
+        out = np.empty(phi.shape[:-1] + (self.n_params,))
+        np.multiply(d_mean[..., None], phi, out=out[..., :-1])
+        np.multiply(d_sigma, d_positive_sigma(sigma_p), out=out[..., -1])
+        return out
 
     def sample(self, theta, states, rng):
         return self.sampler(theta)(states, rng)
