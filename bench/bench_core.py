@@ -2,8 +2,9 @@
 
 Memories: (synthetic) N trials of horizon T from N/10 policies of a 5-parameter
 linear-Gaussian policy on a 4-D state (the shape of the cartpole problem), rewards
--|s|^2; (cartpole) N real cartpole trials from N/10 policies along a random walk
-from a pool policy.
+-|s|^2; (cartpole, acrobot) N real trials from N/10 policies along a random walk
+from a pool policy.  "no feature memo" turns off FeatureGaussianPolicy's memo of
+the stored states' features (same run, for the ratio).
 
     python bench/bench_core.py            # full table (about a minute)
     python bench/bench_core.py --quick    # one configuration
@@ -44,19 +45,19 @@ def make_memory(n_trials: int, horizon: int, seed: int = 0, per_policy: int = 10
     return mem
 
 
-def cartpole_memory(n_trials: int, seed: int = 0, per_policy: int = 10) -> tuple[TrialMemory, object]:
-    """A memory of real cartpole trials (horizon 200) along a random walk in theta."""
+def testbed_memory(name: str, n_trials: int, seed: int = 0, per_policy: int = 10) -> tuple[TrialMemory, object]:
+    """A memory of real trials of testbed ``name`` along a random walk in theta from a pool policy."""
     from isps_ros.testbeds import make
     from isps_ros.testbeds.pool import initial_policy_pool
 
-    tb = make("cartpole")
+    tb = make(name)
     rng = np.random.default_rng(seed)
-    theta = initial_policy_pool("cartpole", n=1, seed=seed)[0]
-    mem = TrialMemory("cartpole", tb.policy.n_params)
+    theta = initial_policy_pool(name, n=1, seed=seed)[0]
+    mem = TrialMemory(name, tb.policy.n_params)
     for j in range(n_trials // per_policy):
         theta = theta + rng.normal(scale=0.05, size=theta.size) * np.maximum(1.0, np.abs(theta)) * 0.1
         ro = tb.rollout(theta, per_policy, rng)
-        mem.extend(ro.to_trials(theta, "cartpole", f"p{j}", [f"p{j}/{i}" for i in range(per_policy)]))
+        mem.extend(ro.to_trials(theta, name, f"p{j}", [f"p{j}/{i}" for i in range(per_policy)]))
     return mem, tb.policy
 
 
@@ -69,9 +70,11 @@ def median_time(fn, repeats: int) -> float:
     return float(np.median(times))
 
 
-def search_time(n_trials, horizon, algorithm="ours", repeats=3, testbed=None):
-    if testbed == "cartpole":
-        mem, policy = cartpole_memory(n_trials)
+def search_time(n_trials, horizon, algorithm="ours", repeats=3, testbed=None, memo=True):
+    if testbed:
+        mem, policy = testbed_memory(testbed, n_trials)
+        if not memo:  # the feature memo of FeatureGaussianPolicy off: features recomputed per call
+            policy.memo_size = 0
     else:
         mem, policy = make_memory(n_trials, horizon), POLICY
     cfg = make_config(algorithm)
@@ -109,13 +112,16 @@ def main(argv=None):
     print("|---|---|---|---|---|---|---|---|")
     configs = [("ours", 500, 200)] if args.quick else [
         ("cartpole:ours", 500, 200), ("cartpole:ours-rec", 500, 200),
+        ("acrobot:ours", 500, 400), ("acrobot:ours (no memo)", 500, 400), ("acrobot:ours-rec", 500, 400),
         ("ours", 500, 200), ("ours-vec", 500, 200), ("ours-rec", 500, 200), ("ours-b", 500, 200),
         ("ours", 100, 200), ("ours", 250, 200), ("ours", 1000, 200),
         ("ours", 500, 50), ("ours", 500, 100), ("ours", 500, 400),
     ]
     for alg, n, h in configs:
         testbed, _, alg = alg.rpartition(":")
-        t, res = search_time(n, h, alg, testbed=testbed or None)
+        alg, memo = alg.removesuffix(" (no memo)"), not alg.endswith(" (no memo)")
+        t, res = search_time(n, h, alg, testbed=testbed or None, memo=memo)
+        alg = alg if memo else alg + " (no feature memo)"
         print(f"| {testbed or 'synthetic'} | {alg} | {n} | {h} | {t:.3f} | {res.evaluations} | {res.ess:.1f} | {res.stop_reason} |")
     print()
     print("| N trials | horizon | new batch: incremental (s) | full recompute (s) | gain |")

@@ -15,16 +15,12 @@ import numpy as np
 
 from isps_ros import experiment as ex
 
-PAIRS = {
-    "lqr": [("ours", "gp"), ("ours", "isgp"), ("ours", "ps"), ("isgp", "gp"), ("ps+m", "ps"), ("ps+b", "ps"),
-            ("ps+e", "ps"), ("ours", "ours-m"), ("ours", "ours-b"), ("ours", "ours-e")],
-    "cartpole": [("ours", "gp"), ("ours", "isgp"), ("ours", "ps"), ("ours", "ps+m"), ("isgp", "gp"),
-                 ("ours", "ours-rec"), ("ours", "ours-b"), ("ours", "ours-vec"), ("ps+m", "ps"), ("ps+b", "ps"),
-                 ("ps+e", "ps"), ("ours", "ours-m"), ("ours", "ours-e"), ("ours-m", "isgp"), ("ours-b", "isgp"),
-                 ("ours-e", "isgp"), ("cmaes", "ours")],
-    "mountain_car": [("ours", "gp"), ("ours", "isgp"), ("ours", "ps"), ("isgp", "gp")],
-    "acrobot": [("ours", "gp"), ("ours", "isgp"), ("ours", "ps"), ("isgp", "gp")],
-}
+#: Figure 2 and 3's comparisons (the paper makes them on cartpole; run on every testbed here)
+FIGURE_PAIRS = [("ours", "gp"), ("ours", "isgp"), ("ours", "ps"), ("ours", "ps+m"), ("isgp", "gp"),
+                ("ours", "ours-rec"), ("ours", "ours-b"), ("ours", "ours-vec"), ("ps+m", "ps"), ("ps+b", "ps"),
+                ("ps+e", "ps"), ("ours", "ours-m"), ("ours", "ours-e"), ("ours-m", "isgp"), ("ours-b", "isgp"),
+                ("ours-e", "isgp"), ("cmaes", "ours"), ("ours", "reinforce"), ("gp", "reinforce")]
+PAIRS = {tb: FIGURE_PAIRS for tb in ("lqr", "cartpole", "mountain_car", "acrobot")}
 
 
 def final_value(rows: list[dict], window: int, key: str = "mean_return") -> float:

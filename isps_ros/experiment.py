@@ -287,6 +287,20 @@ def grid_tasks(cfg: ExperimentConfig) -> list[tuple]:
     return [(tb, alg, int(k)) for tb in cfg.testbeds for alg in cfg.algorithms for k in cfg.initial_policies]
 
 
+def scouts_first(tasks: list[tuple]) -> list[tuple]:
+    """``tasks`` reordered so the first run of every (testbed, algorithm) comes first.
+
+    The ETA estimates a run by the finished runs of its (testbed, algorithm); run one of
+    each early and the ETA is right from then on (acrobot's search runs cost 100 times
+    LQR's), and the most expensive runs do not all wait for the end.
+    """
+    seen, first, rest = set(), [], []
+    for a in tasks:
+        (rest if (a[0], a[1]) in seen else first).append(a)
+        seen.add((a[0], a[1]))
+    return first + rest
+
+
 def _task(args: tuple) -> tuple[str, float]:
     testbed, algorithm, k, seed, iterations, m, overrides, out = args
     rows, meta = run_experiment(testbed, algorithm, k, seed, iterations, m, overrides)
@@ -309,7 +323,9 @@ def run_grid(cfg: ExperimentConfig, log: Callable[[str], None] | None = None) ->
 
     Progress (one line per finished run, with an ETA) goes to ``log`` (default: stderr).
     The ETA is the mean wall time of the finished runs of the same (testbed, algorithm)
-    -- or of all finished runs -- summed over the remaining runs, divided by the workers.
+    -- or of all finished runs -- summed over the remaining runs, divided by the workers;
+    one run of every (testbed, algorithm) goes first (:func:`scouts_first`) so that
+    estimate exists early.
 
     Returns
     -------
@@ -327,6 +343,7 @@ def run_grid(cfg: ExperimentConfig, log: Callable[[str], None] | None = None) ->
             skipped.append(meta["run_name"])
         else:
             todo.append((tb, alg, k, cfg.seed, cfg.iterations, cfg.trials_per_iteration, ov, str(out)))
+    todo = scouts_first(todo)
     log(f"grid: {len(todo) + len(skipped)} runs, {len(skipped)} already complete in {out}, "
         f"{len(todo)} to run on {cfg.workers} worker(s)")
     t0 = time.perf_counter()

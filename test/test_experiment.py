@@ -136,3 +136,10 @@ def test_quick_variant_end_to_end(tmp_path):
     assert (out / "summary.csv").exists() and "100 trials" in (out / "results.md").read_text()
     for name in ("fig2b_lqr.png", "fig2c_cartpole.png"):
         assert (out / name).stat().st_size > 5000
+
+
+def test_one_run_of_every_testbed_and_algorithm_goes_first():
+    tasks = [("lqr", "ours", 0), ("lqr", "ours", 1), ("lqr", "gp", 0), ("lqr", "gp", 1), ("acrobot", "ours", 0),
+             ("acrobot", "ours", 1)]
+    assert ex.scouts_first(tasks) == [("lqr", "ours", 0), ("lqr", "gp", 0), ("acrobot", "ours", 0),
+                                      ("lqr", "ours", 1), ("lqr", "gp", 1), ("acrobot", "ours", 1)]
