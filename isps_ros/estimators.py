@@ -231,6 +231,7 @@ class ReturnEstimator:
         self.evaluations = 0
         #: number of thetas at which only the (cheap) ESS was computed
         self.ess_checks = 0
+        self._g_buf = None  # see _score_buffer
         self.refresh()
 
     def refresh(self) -> "ReturnEstimator":
@@ -315,9 +316,9 @@ class ReturnEstimator:
         """Whole-trajectory scores grad log P(tau_i; theta), shape (N, n)."""
         return self._step_scores_tm(theta).sum(axis=0)
 
-    def _step_scores_tm(self, theta: np.ndarray) -> np.ndarray:
+    def _step_scores_tm(self, theta: np.ndarray, out: np.ndarray | None = None) -> np.ndarray:
         """grad log pi_theta(u_it | s_it), time-major, 0 at padded steps; shape (T, N, n)."""
-        g = self.policy.grad_log_prob(theta, self._states_tm, self._actions_tm)
+        g = self.policy.grad_log_prob(theta, self._states_tm, self._actions_tm, out=out)
         if self._any_pad:
             g[self._pad_tm] = 0.0
         return g
@@ -328,7 +329,7 @@ class ReturnEstimator:
         The policy methods treat their first two axes alike, so they are called on
         the time-major arrays directly.
         """
-        return _prefix_sum(self._step_scores_tm(theta), axis=0, out=out)
+        return _prefix_sum(self._step_scores_tm(theta, out=out), axis=0)
 
     # -- U_hat ---------------------------------------------------------------------------------
     #: thetas per internal batch: bounds the (chunk, T, N, n) score arrays
@@ -380,7 +381,7 @@ class ReturnEstimator:
         if cfg.baseline_depth == 0 or not baseline:
             return Estimate(plain, ess, plain)
         K, T = w.shape[:2]
-        g = np.empty((K, T, N, self.policy.n_params))
+        g = self._score_buffer(K, T, N)
         for k, th in enumerate(batch):
             self._scores(th, out=g[k])
         w = w.reshape(K * T, N)
@@ -397,6 +398,18 @@ class ReturnEstimator:
         if self._clip:
             u = np.clip(u, self._step_min, self._step_max)
         return Estimate(u.sum(axis=1), ess, plain)
+
+    def _score_buffer(self, K: int, T: int, N: int) -> np.ndarray:
+        """A (K, T, N, n) scratch array for prefix scores, kept between evaluations.
+
+        One buffer of ``chunk`` thetas (130 MB for 500 acrobot trials of 400 steps)
+        instead of a fresh one per evaluation: each fresh one is new pages to fault in.
+        """
+        shape = (max(K, self.chunk), T, N, self.policy.n_params)
+        buf = self._g_buf
+        if buf is None or buf.shape[1:] != shape[1:] or buf.shape[0] < K:
+            buf = self._g_buf = np.empty(shape)
+        return buf[:K]
 
     def u_hat(self, theta: np.ndarray) -> np.ndarray:
         """U_hat(theta), shape (K,) or scalar for a single theta."""

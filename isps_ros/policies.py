@@ -42,6 +42,14 @@ def as_theta_batch(theta: np.ndarray, n_params: int) -> tuple[np.ndarray, bool]:
     return batch, single
 
 
+def store(values: np.ndarray, out: np.ndarray | None) -> np.ndarray:
+    """``values``, copied into ``out`` when one is given (the ``out`` convention of the policies)."""
+    if out is None:
+        return values
+    out[...] = values
+    return out
+
+
 class Policy(ABC):
     """A parameterised stochastic policy pi_theta(u | s).
 
@@ -75,7 +83,9 @@ class Policy(ABC):
         """
 
     @abstractmethod
-    def grad_log_prob(self, theta: np.ndarray, states: np.ndarray, actions: np.ndarray) -> np.ndarray:
+    def grad_log_prob(
+        self, theta: np.ndarray, states: np.ndarray, actions: np.ndarray, out: np.ndarray | None = None
+    ) -> np.ndarray:
         """Analytic gradient d log pi_theta(u_t | s_t) / d theta.
 
         Parameters
@@ -83,6 +93,8 @@ class Policy(ABC):
         theta : ndarray, shape (n,)
         states : ndarray, shape (M, T, ds)
         actions : ndarray, shape (M, T, du)
+        out : ndarray, shape (M, T, n), optional
+            Written in place and returned (the estimators reuse one buffer).
 
         Returns
         -------
@@ -161,14 +173,14 @@ class LinearGaussianPolicy(Policy):
         lp = -0.5 * z**2 - np.log(sigma) - 0.5 * LOG_2PI
         return lp[0] if single else lp
 
-    def grad_log_prob(self, theta, states, actions):
+    def grad_log_prob(self, theta, states, actions, out=None):
         k, log_sigma, _ = self._split(theta)
         k, log_sigma = k[0], log_sigma[0]
         sigma = np.exp(log_sigma)
         resid = actions[..., 0] - states @ k
         d_k = (resid / sigma**2)[..., None] * states
         d_log_sigma = (resid / sigma) ** 2 - 1.0
-        return np.concatenate([d_k, d_log_sigma[..., None]], axis=-1)
+        return store(np.concatenate([d_k, d_log_sigma[..., None]], axis=-1), out)
 
     def sample(self, theta, states, rng):
         k, log_sigma, _ = self._split(theta)

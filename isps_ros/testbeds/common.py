@@ -187,17 +187,17 @@ class FeatureGaussianPolicy(Policy):
     def log_prob(self, theta, states, actions):
         K, sigma_p, single = self._split(theta)
         phi, off = self._phi_offset(states)
-        mean = off + np.einsum("kf,mtf->kmt", K, phi)
+        mean = off + (K @ phi.reshape(-1, phi.shape[-1]).T).reshape(K.shape[:1] + phi.shape[:-1])  # BLAS
         sigma = positive_sigma(sigma_p)[:, None, None]
         lp = gaussian_log_prob(actions[None, ..., 0] - mean, sigma)
         return lp[0] if single else lp
 
-    def grad_log_prob(self, theta, states, actions):
+    def grad_log_prob(self, theta, states, actions, out=None):
         K, sigma_p, _ = self._split(theta)
         K, sigma_p = K[0], sigma_p[0]
         phi, off = self._phi_offset(states)
         d_mean, d_sigma = gaussian_score(actions[..., 0] - (off + phi @ K), positive_sigma(sigma_p))
-        out = np.empty(phi.shape[:-1] + (self.n_params,))
+        out = np.empty(phi.shape[:-1] + (self.n_params,)) if out is None else out
         np.multiply(d_mean[..., None], phi, out=out[..., :-1])
         np.multiply(d_sigma, d_positive_sigma(sigma_p), out=out[..., -1])
         return out

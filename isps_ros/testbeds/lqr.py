@@ -8,7 +8,7 @@ import numpy as np
 from scipy import optimize
 from scipy.special import expit
 
-from isps_ros.policies import Policy, as_theta_batch
+from isps_ros.policies import Policy, as_theta_batch, store
 from isps_ros.testbeds.base import Rollout, Testbed
 from isps_ros.testbeds.common import RolloutBuffers, check_n_trials, gaussian_log_prob, gaussian_score
 
@@ -131,7 +131,7 @@ class LQRPolicy(Policy):
         lp = gaussian_log_prob(resid, sigma[:, None, None])
         return lp[0] if single else lp
 
-    def grad_log_prob(self, theta, states, actions):
+    def grad_log_prob(self, theta, states, actions, out=None):
         batch, _ = as_theta_batch(theta, self.n_params)
         K1, K2 = batch[0]
         s1, s2 = expit(-K1), expit(-K2)
@@ -140,7 +140,7 @@ class LQRPolicy(Policy):
         d_mean, d_sigma = gaussian_score(actions[..., 0] - L * x, sigma)
         dL_dK1 = -L_SPAN * s1 * (1.0 - s1)
         dsigma_dK2 = -s2 * (1.0 - s2)
-        return np.stack([d_mean * x * dL_dK1, d_sigma * dsigma_dK2], axis=-1)
+        return store(np.stack([d_mean * x * dL_dK1, d_sigma * dsigma_dK2], axis=-1), out)
 
     def sample(self, theta, states, rng):
         L, sigma, _ = self._L_sigma(theta)

@@ -9,7 +9,7 @@ from typing import Callable
 import numpy as np
 from scipy.special import log_ndtr
 
-from isps_ros.policies import LOG_2PI, Policy, as_theta_batch
+from isps_ros.policies import LOG_2PI, Policy, as_theta_batch, store
 from isps_ros.testbeds.base import Rollout, Testbed
 from isps_ros.testbeds.common import RolloutBuffers, check_n_trials, d_positive_sigma, positive_sigma
 
@@ -78,7 +78,7 @@ class MountainCarPolicy(Policy):
         lp = log_ndtr(actions[None, ..., 0] * z)
         return lp[0] if single else lp
 
-    def grad_log_prob(self, theta, states, actions):
+    def grad_log_prob(self, theta, states, actions, out=None):
         batch, _ = as_theta_batch(theta, self.n_params)
         K1, K2, sigma_p = batch[0]
         sigma = positive_sigma(sigma_p)
@@ -89,9 +89,9 @@ class MountainCarPolicy(Policy):
         # d log Phi(w) / dw = phi(w) / Phi(w), in log space
         ratio = np.exp(-0.5 * w * w - 0.5 * LOG_2PI - log_ndtr(w))
         dz = u * ratio
-        return np.stack(
+        return store(np.stack(
             [dz * (-c / sigma), dz * (-1.0 / sigma), dz * (-z / sigma) * d_positive_sigma(sigma_p)], axis=-1
-        )
+        ), out)
 
     def sample(self, theta, states, rng):
         return self.sampler(theta)(states, rng)
