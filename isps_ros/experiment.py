@@ -24,12 +24,14 @@ This module never imports rclpy.
 """
 from __future__ import annotations
 
+import contextlib
 import csv
 import dataclasses
 import functools
 import io
 import json
 import math
+import multiprocessing
 import os
 import sys
 import time
@@ -318,6 +320,34 @@ def format_progress(done: int, total: int, elapsed: float, eta: float, name: str
     return f"[{done}/{total}] {pct:5.1f}%  elapsed {hms(elapsed)}  ETA {hms(eta)}  {name}".rstrip()
 
 
+#: environment variables that cap a BLAS library's threads
+BLAS_THREAD_VARIABLES = ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS")
+
+
+@contextlib.contextmanager
+def worker_pool(workers: int):
+    """A pool of ``workers`` fresh processes with one BLAS thread each (a context manager).
+
+    The workers already fill the cores; a BLAS that also threads its larger products
+    (OpenBLAS does for the policies' means) puts twice as many busy threads as cores,
+    which measured 1.5x slower on acrobot with 2 workers.  The cap is an environment
+    variable read when numpy loads, so the workers are spawned, not forked, while it
+    is set (variables the user set are left alone; all are restored afterwards).
+    """
+    saved = {k: os.environ.get(k) for k in BLAS_THREAD_VARIABLES}
+    for k in BLAS_THREAD_VARIABLES:
+        os.environ.setdefault(k, "1")
+    try:
+        with ProcessPoolExecutor(max_workers=workers, mp_context=multiprocessing.get_context("spawn")) as pool:
+            yield pool
+    finally:
+        for k, v in saved.items():
+            if v is None:
+                os.environ.pop(k, None)
+            else:
+                os.environ[k] = v
+
+
 def run_grid(cfg: ExperimentConfig, log: Callable[[str], None] | None = None) -> dict:
     """Run every run of the grid not already complete in ``cfg.out``, on ``cfg.workers`` processes.
 
@@ -325,7 +355,9 @@ def run_grid(cfg: ExperimentConfig, log: Callable[[str], None] | None = None) ->
     The ETA is the mean wall time of the finished runs of the same (testbed, algorithm)
     -- or of all finished runs -- summed over the remaining runs, divided by the workers;
     one run of every (testbed, algorithm) goes first (:func:`scouts_first`) so that
-    estimate exists early.
+    estimate exists early.  With ``workers > 1`` the workers are spawned
+    (:func:`worker_pool`), so a script calling this needs the usual
+    ``if __name__ == "__main__":`` guard.
 
     Returns
     -------
@@ -367,7 +399,7 @@ def run_grid(cfg: ExperimentConfig, log: Callable[[str], None] | None = None) ->
                 ran.append(name)
                 log(format_progress(len(ran), len(todo), time.perf_counter() - t0, eta(todo[i + 1:]), name))
         else:
-            with ProcessPoolExecutor(max_workers=cfg.workers) as ex:
+            with worker_pool(cfg.workers) as ex:
                 for a in todo:
                     pending[ex.submit(_task, a)] = a
                 left = list(todo)

@@ -143,3 +143,13 @@ def test_one_run_of_every_testbed_and_algorithm_goes_first():
              ("acrobot", "ours", 1)]
     assert ex.scouts_first(tasks) == [("lqr", "ours", 0), ("lqr", "gp", 0), ("acrobot", "ours", 0),
                                       ("lqr", "ours", 1), ("lqr", "gp", 1), ("acrobot", "ours", 1)]
+
+
+def test_grid_workers_get_one_blas_thread_and_the_parent_keeps_its_environment(monkeypatch):
+    for k in ex.BLAS_THREAD_VARIABLES:
+        monkeypatch.delenv(k, raising=False)
+    monkeypatch.setenv("MKL_NUM_THREADS", "3")  # set by the user: left alone
+    with ex.worker_pool(2) as pool:
+        seen = {k: pool.submit(os.getenv, k).result() for k in ex.BLAS_THREAD_VARIABLES}
+    assert seen == {"OPENBLAS_NUM_THREADS": "1", "OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "3"}
+    assert "OPENBLAS_NUM_THREADS" not in os.environ and os.environ["MKL_NUM_THREADS"] == "3"
