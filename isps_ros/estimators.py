@@ -239,8 +239,7 @@ class ReturnEstimator:
         if self.memory.n_trials == 0:
             raise ValueError("the memory is empty: run trials first")
         self.mixture.update()
-        self._arr = self.memory.arrays()
-        arr = self._arr
+        arr = self.memory.arrays()
         N, T = arr.mask.shape
         L = arr.rewards.shape[1]
         disc = self.config.gamma ** np.arange(L)

@@ -104,3 +104,14 @@ def test_feature_memo_serves_only_frozen_arrays(name):
     pol.log_prob(theta, view, roll.actions[1:])
     assert not any(ref is view for ref, *_ in pol._memo)
     assert "_memo" not in pickle.loads(pickle.dumps(pol)).__dict__
+
+
+@pytest.mark.parametrize("name", TESTBEDS)
+def test_grad_log_prob_writes_into_out(name):
+    tb = make(name)
+    roll = tb.rollout(THETAS[name], 3, np.random.default_rng(4))
+    want = tb.policy.grad_log_prob(THETAS[name], roll.states, roll.actions)
+    buf = np.full(want.shape, np.nan)
+    got = tb.policy.grad_log_prob(THETAS[name], roll.states, roll.actions, out=buf)
+    assert got is buf
+    np.testing.assert_array_equal(buf, want)
