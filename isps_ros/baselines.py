@@ -10,6 +10,20 @@ variance is smallest for (eq. 4.2, sample form eq. 5.2)
 
     b = E_Q[w^2 g g^T]^{-1} E_Q[w^2 g h].
 
+With weighted (self-normalised) importance sampling, the estimate is a ratio, and
+by the delta method its variance is that of w (h - U), not of w h.  The baseline
+is therefore fitted on the centred quantity,
+
+    b = E_Q[w^2 g g^T]^{-1} E_Q[w^2 g (h - h_bar)],   h_bar = sum_i w_i h_i / sum_i w_i,
+
+at every level and in every fold (h_bar of the samples the baseline is fitted on;
+``centre=True``, what the estimators use with weighted IS).
+This keeps the estimate equivariant: adding c to every h moves it by exactly c, and
+scaling h scales it; fitted on the uncentred h, b changed with c and so did the
+estimate (by c b^T mean(w g), large where mean(w g) is far from 0, i.e. far from the
+data).  For a fixed centre the correction still has expectation zero, so nothing
+else about the estimator changes.
+
 * **vector** baseline: h is a scalar (the return R), b has shape (n,);
 * **matrix** baseline: h is a vector (e.g. the per-step rewards of eq. 3.2), and each
   entry gets its own baseline vector, stacked into a matrix;
@@ -78,6 +92,7 @@ def baselined_mean(
     folds: int = 1,
     overwrite_g: bool = False,
     shrinkage: float = 0.0,
+    centre: bool = True,
 ) -> np.ndarray:
     """(1/N) sum_i w_i (h_i - b^T g_i) with a minimum-variance baseline of ``depth`` levels.
 
@@ -103,6 +118,12 @@ def baselined_mean(
     shrinkage : float
         Data-matched ridge (:func:`data_matched_ridge`), computed from the weights of
         the samples each baseline is fitted on (the training folds when splitting).
+    centre : bool
+        Fit every baseline on h - h_bar (h_bar the weighted mean of the samples it is
+        fitted on): the minimum-variance baseline of the self-normalised (weighted IS)
+        estimate, which makes the estimate shift-equivariant.  False: eq. 4.2 on the
+        raw h, the minimum-variance baseline of plain IS (eq. 2.2), which is not
+        shift-equivariant to begin with.
 
     Returns
     -------
@@ -117,14 +138,14 @@ def baselined_mean(
     wg = np.multiply(g, w[..., None], out=g if overwrite_g and folds == 1 else None)
     if folds == 1:
         r = data_matched_ridge(w, n, ridge, shrinkage) if shrinkage else ridge
-        return _corrected_mean(w, wg, h, depth, _gram(wg), r)
+        return _corrected_mean(w, wg, h, depth, _gram(wg), r, centre)
     fold = np.arange(N) % folds
     out = np.zeros((B, h.shape[-1]))
     for k in range(folds):
         train = fold != k
         wt, wgt = w[:, train], wg[:, train]
         r = data_matched_ridge(wt, n, ridge, shrinkage) if shrinkage else ridge  # training fold only
-        b, _ = _baseline(wt, wgt, h[:, train], depth, _gram(wgt), r)
+        b, _ = _baseline(wt, wgt, h[:, train], depth, _gram(wgt), r, centre)
         test = ~train
         corrected = h[:, test] - np.matmul(g[:, test], b)
         out += np.matmul(w[:, None, test], corrected)[:, 0, :]
@@ -162,29 +183,43 @@ def _gram(wg: np.ndarray) -> np.ndarray:
     return np.matmul(wg.transpose(0, 2, 1), wg) / wg.shape[1]
 
 
-def _baseline(w, wg, h, depth, A, r):
+def _baseline(w, wg, h, depth, A, r, centre):
     """The baseline b of eq. 4.2 and sum_i w_i g_i, shapes (B, n, E) and (B, n).
 
-    b = (A + ridge)^{-1} E_Q[w^2 g h], its numerator estimated with ``depth - 1``
-    levels of baseline.  All levels regress on the same scores with the same weights,
+    b = (A + ridge)^{-1} E_Q[w^2 g (h - h_bar)] (h_bar = 0 unless ``centre``), its
+    numerator estimated with ``depth - 1`` levels of baseline.  All levels regress on the same scores with the same weights,
     so they share the matrix ``A`` (:func:`_gram`) and the relative ridge ``r``.
     """
     B, N, E = h.shape
-    rhs = np.empty((B, N, E + 1))  # one product gives sum w^2 g h (E columns) and sum w g
-    np.multiply(w[..., None], h, out=rhs[..., :E])
+    rhs = np.empty((B, N, E + 1))  # one product gives sum w^2 g (h - h_bar) (E columns) and sum w g
+    if centre:  # h_bar: the baseline-free weighted estimate of these samples
+        np.subtract(h, _weighted_mean(w, h)[:, None, :], out=rhs[..., :E])
+    else:
+        rhs[..., :E] = h
+    if depth > 1:
+        centred = rhs[..., :E].copy()
+    rhs[..., :E] *= w[..., None]
     rhs[..., E] = 1.0
     both = np.matmul(wg.transpose(0, 2, 1), rhs)
     if depth == 1:
         numerator = both[..., :E] / N
-    else:  # f_i = w_i g_i h_i^T, so that E_Q[w^2 g h] = E_Q[w f], itself baselined
+    else:  # f_i = w_i g_i (h_i - h_bar)^T, so that E_Q[w^2 g (h - h_bar)] = E_Q[w f], itself baselined
         n = wg.shape[-1]
-        f = (wg[..., :, None] * h[..., None, :]).reshape(B, N, n * E)
-        numerator = _corrected_mean(w, wg, f, depth - 1, A, r).reshape(B, n, E)
+        f = (wg[..., :, None] * centred[..., None, :]).reshape(B, N, n * E)
+        numerator = _corrected_mean(w, wg, f, depth - 1, A, r, centre).reshape(B, n, E)
     return _solve(A, numerator, r), both[..., E]
 
 
-def _corrected_mean(w, wg, h, depth, A, r):
+def _weighted_mean(w: np.ndarray, h: np.ndarray) -> np.ndarray:
+    """sum_i w_i h_i / sum_i w_i, shape (B, E); 0 where every weight is 0."""
+    total = np.sum(w, axis=1)
+    mean = np.matmul(w[:, None, :], h)[:, 0, :]
+    ok = total > 0
+    return np.where(ok[:, None], mean / np.where(ok, total, 1.0)[:, None], 0.0)
+
+
+def _corrected_mean(w, wg, h, depth, A, r, centre):
     """(1/N) sum_i w_i (h_i - b^T g_i) with a ``depth``-level baseline; shape (B, E)."""
-    b, sum_wg = _baseline(w, wg, h, depth, A, r)
+    b, sum_wg = _baseline(w, wg, h, depth, A, r, centre)
     # mean_i w_i (h_i - b^T g_i) = mean(w h) - b^T mean(w g)
     return (np.matmul(w[:, None, :], h)[:, 0, :] - np.matmul(sum_wg[:, None, :], b)[:, 0, :]) / w.shape[1]

@@ -226,7 +226,8 @@ class ReturnEstimator:
         self.memory = memory
         self.config = config or EstimatorConfig()
         self.mixture = MixtureCache(policy, memory)
-        self._clip = self.config.clip_to_hull and self.config.weighting == "wis"
+        self._wis = self.config.weighting == "wis"
+        self._clip = self.config.clip_to_hull and self._wis
         #: number of thetas at which U_hat was evaluated since construction
         self.evaluations = 0
         #: number of thetas at which only the (cheap) ESS was computed
@@ -369,7 +370,7 @@ class ReturnEstimator:
                 return Estimate(plain, ess, plain)
             g = np.stack([self._trajectory_scores(th) for th in batch])  # (K, N, n)
             u = baselined_mean(w, g, h[..., None], cfg.baseline_depth, cfg.ridge, cfg.baseline_folds,
-                               shrinkage=cfg.baseline_shrinkage)[..., 0]
+                               shrinkage=cfg.baseline_shrinkage, centre=self._wis)[..., 0]
             if self._clip:
                 u = np.clip(u, self._returns.min(), self._returns.max())
             return Estimate(u, ess, plain)
@@ -393,6 +394,7 @@ class ReturnEstimator:
             cfg.baseline_folds,
             overwrite_g=True,
             shrinkage=cfg.baseline_shrinkage,
+            centre=self._wis,
         ).reshape(K, T)
         if self._clip:
             u = np.clip(u, self._step_min, self._step_max)

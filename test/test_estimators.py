@@ -94,9 +94,14 @@ def test_baseline_matches_a_brute_force_least_squares_fit():
     g = rng.normal(size=(1, N, n))
     h = rng.normal(size=(1, N, 1)) + g[..., :1] * 2.0
     b_ls, *_ = np.linalg.lstsq(w[0, :, None] * g[0], w[0] * h[0, :, 0], rcond=None)
-    got = baselined_mean(w, g, h, depth=1, ridge=0.0)
+    got = baselined_mean(w, g, h, depth=1, ridge=0.0, centre=False)
     want = np.mean(w[0] * (h[0, :, 0] - g[0] @ b_ls))
     assert got[0, 0] == pytest.approx(want, rel=1e-10)
+    # centred (weighted IS): the same regression of h - h_bar, h_bar the weighted mean
+    h_bar = np.sum(w[0] * h[0, :, 0]) / np.sum(w[0])
+    b_c, *_ = np.linalg.lstsq(w[0, :, None] * g[0], w[0] * (h[0, :, 0] - h_bar), rcond=None)
+    got = baselined_mean(w, g, h, depth=1, ridge=0.0)
+    assert got[0, 0] == pytest.approx(np.mean(w[0] * (h[0, :, 0] - g[0] @ b_c)), rel=1e-10)
 
 
 def test_gradient_at_the_sampling_policy_is_the_reinforce_estimate():
@@ -232,7 +237,8 @@ def test_empty_memory_is_refused():
         ReturnEstimator(POLICY, TrialMemory())
 
 
-def test_data_splitting_fits_each_fold_on_the_other_folds_only():
+@pytest.mark.parametrize("centre", [False, True])
+def test_data_splitting_fits_each_fold_on_the_other_folds_only(centre):
     # reference: fold k's baseline, ridge included, uses only the samples of the other folds
     from isps_ros.baselines import data_matched_ridge, min_variance_baseline
 
@@ -241,19 +247,22 @@ def test_data_splitting_fits_each_fold_on_the_other_folds_only():
     w = rng.gamma(1.0, size=(1, N))
     g = rng.normal(size=(1, N, n))
     h = rng.normal(size=(1, N, 1)) + g[..., :1]
-    got = baselined_mean(w, g, h, depth=1, ridge=1e-3, folds=3, shrinkage=10.0)
+    got = baselined_mean(w, g, h, depth=1, ridge=1e-3, folds=3, shrinkage=10.0, centre=centre)
     want = 0.0
     for k in range(3):
         tr, te = np.arange(N) % 3 != k, np.arange(N) % 3 == k
         wt, gt, ht = w[:, tr], g[:, tr], h[:, tr]
+        if centre:  # centred at the training folds' own weighted mean
+            ht = ht - np.sum(wt[0] * ht[0, :, 0]) / np.sum(wt[0])
         num = np.matmul((wt[..., None] * gt).transpose(0, 2, 1), wt[..., None] * ht) / tr.sum()
         b = min_variance_baseline(wt, gt, num, data_matched_ridge(wt, n, 1e-3, 10.0))
         want += np.sum(w[0, te] * (h[0, te, 0] - g[0, te] @ b[0, :, 0]))
     assert got[0, 0] == pytest.approx(want / N, rel=1e-12)
 
 
+@pytest.mark.parametrize("centre", [False, True])
 @pytest.mark.parametrize("folds", [1, 3])
-def test_recursive_baseline_is_the_nested_formula_written_out(folds):
+def test_recursive_baseline_is_the_nested_formula_written_out(folds, centre):
     # depth 2 (Section 4): the numerator E_Q[w^2 g h] = E_Q[w f], f_i = w_i g_i h_i, is itself
     # estimated with a minimum-variance baseline b1 on the same samples; b = A^-1 that estimate
     from isps_ros.baselines import data_matched_ridge
@@ -267,7 +276,10 @@ def test_recursive_baseline_is_the_nested_formula_written_out(folds):
     def solve(A, rhs, r):
         return np.linalg.solve(A + (r * np.trace(A) / n + np.finfo(float).tiny ** 0.5) * np.eye(n), rhs)
 
-    got = baselined_mean(w, g, h, depth=2, ridge=1e-3, folds=folds, shrinkage=10.0)
+    got = baselined_mean(w, g, h, depth=2, ridge=1e-3, folds=folds, shrinkage=10.0, centre=centre)
+
+    def centred(wt, x):  # x - its weighted mean (each level of the centred form)
+        return x - (wt @ x) / wt.sum() if centre else x
     for j in range(B):
         want = 0.0
         for k in range(folds):
@@ -276,8 +288,8 @@ def test_recursive_baseline_is_the_nested_formula_written_out(folds):
             wt, gt, ht = w[j, tr], g[j, tr], h[j, tr, 0]
             r = data_matched_ridge(wt[None], n, 1e-3, 10.0)[0]
             A = np.einsum("i,ia,ib->ab", wt**2, gt, gt) / tr.sum()
-            f = (wt * ht)[:, None] * gt  # (N_train, n)
-            b1 = solve(A, np.einsum("i,ia,ib->ab", wt**2, gt, f) / tr.sum(), r)  # (n, n)
+            f = (wt * centred(wt, ht))[:, None] * gt  # (N_train, n)
+            b1 = solve(A, np.einsum("i,ia,ib->ab", wt**2, gt, centred(wt, f)) / tr.sum(), r)  # (n, n)
             numerator = np.mean(wt[:, None] * (f - gt @ b1), axis=0)
             b = solve(A, numerator, r)
             want += np.sum(w[j, te] * (h[j, te, 0] - g[j, te] @ b))

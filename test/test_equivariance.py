@@ -1,0 +1,77 @@
+"""Every estimate of U moves with the rewards as its mathematics says (issue 11).
+
+Adding c to every per-step reward adds c * L to U(theta) (L reward steps); scaling the
+rewards by a > 0 scales U.  A weighted-IS estimate, with or without any depth of
+baseline, trajectory or per-decision, must do the same to rounding: it is a weighted
+mean of the rewards whose correction term (the baseline) is fitted on rewards centred
+at that mean (isps_ros/baselines.py).  Checked on real recorded trials, where the
+uncentred fit was off by up to 2,100% (acrobot), and at thetas on and off the data.
+"""
+import dataclasses
+import pathlib
+
+import numpy as np
+import pytest
+
+from isps_ros import testbeds
+from isps_ros.bag import read_bag
+from isps_ros.estimators import ReturnEstimator
+from isps_ros.learners import ALGORITHMS, make_config
+from isps_ros.search import SearchConfig
+from isps_ros.trial import Trial, TrialMemory
+
+BAGS = pathlib.Path(__file__).resolve().parent.parent / "bags"
+
+# every registered estimator (the search variants' estimator parts), and the other forms and depths
+REGISTERED = sorted(
+    {tuple(sorted(dataclasses.asdict(make_config(n).estimator_config()).items()))
+     for n, spec in ALGORITHMS.items() if issubclass(spec.config, SearchConfig)}
+)
+EXTRA = [dict(estimate=e, baseline_depth=d, baseline_folds=f)
+         for e in ("trajectory", "per_decision") for d in (0, 1, 2, 3) for f in (1, 3)]
+
+
+def _memory(testbed, shift=0.0, scale=1.0):
+    mem = TrialMemory(testbed=testbed)
+    for t in read_bag(BAGS / f"{testbed}.mcap").trials:
+        mem.add(dataclasses.replace(t, rewards=scale * np.asarray(t.rewards) + shift))
+    return mem
+
+
+def _thetas(testbed, mem):
+    past = mem.policy_thetas
+    rng = np.random.default_rng(0)
+    off = past[-1] + 0.05 * np.abs(past[-1]).clip(0.2) * rng.standard_normal(past.shape[1])
+    return np.vstack([past, off])
+
+
+def _configs():
+    out = [(f"registered{i}", dict(c)) for i, c in enumerate(REGISTERED)]
+    out += [(f"{c['estimate']}-d{c['baseline_depth']}-f{c['baseline_folds']}", c) for c in EXTRA]
+    return out
+
+
+@pytest.mark.parametrize("testbed", ["lqr", "cartpole", "acrobot"])
+@pytest.mark.parametrize("name, fields", _configs(), ids=[n for n, _ in _configs()])
+def test_u_hat_is_shift_and_scale_equivariant(testbed, name, fields):
+    from isps_ros.estimators import EstimatorConfig
+
+    cfg = EstimatorConfig(**{k: v for k, v in fields.items() if k in EstimatorConfig.__dataclass_fields__})
+    policy = testbeds.make(testbed).policy
+    base = _memory(testbed)
+    L = base.arrays().rewards.shape[1]
+    assert all(t.horizon == L for t in base.trials), "the bag's trials share one horizon"
+    thetas = _thetas(testbed, base)
+    u0 = ReturnEstimator(policy, base, cfg).evaluate(thetas).u_hat
+    scale_of_u = np.maximum(1.0, np.abs(u0))
+    for c in (-1.0, 1.0, 7.5):
+        u = ReturnEstimator(policy, _memory(testbed, shift=c), cfg).evaluate(thetas).u_hat
+        np.testing.assert_allclose((u - c * L - u0) / scale_of_u, 0.0, atol=1e-9, err_msg=f"shift {c}")
+    u = ReturnEstimator(policy, _memory(testbed, scale=3.0), cfg).evaluate(thetas).u_hat
+    np.testing.assert_allclose((u - 3.0 * u0) / scale_of_u, 0.0, atol=1e-9, err_msg="scale 3")
+
+
+def test_registered_estimators_are_covered():
+    # the ours/ps family spans trajectory and per-decision forms and baseline depths 0-2
+    forms = {(dict(c)["estimate"], dict(c)["baseline_depth"]) for c in REGISTERED}
+    assert {("trajectory", 1), ("per_decision", 0), ("per_decision", 1), ("per_decision", 2)} <= forms
