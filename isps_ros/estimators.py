@@ -160,11 +160,22 @@ class Estimate:
         Effective sample size of the whole-trajectory weights.
     u_hat_plain : ndarray, shape (K,)
         The same estimate without the baseline term.
+    se : ndarray, shape (K,) or None
+        A standard error of the trajectory weighted-IS estimate at theta, the larger of
+
+        * the delta-method one, sqrt(sum_i w~_i^2 (R_i - U_plain)^2) / N (w~ the
+          mean-1 trajectory weights), and
+        * s(theta) / sqrt(ESS), s(theta)^2 = sum_i w~_i d_i^2 / N with d_i the deviation
+          of R_i from the mean return of its own policy's trials (with the
+          n_j / (n_j - 1) correction): the per-trial noise at theta, which never
+          compares R_i with the estimate, so a few agreeing lucky trials that carry
+          all the weight cannot make it small.
     """
 
     u_hat: np.ndarray
     ess: np.ndarray
     u_hat_plain: np.ndarray
+    se: np.ndarray | None = None
 
 
 @dataclass
@@ -247,6 +258,7 @@ class ReturnEstimator:
         rewards = arr.rewards * disc
         # reward at step t >= T (after the last possible action) is weighted by the full ratio
         self._returns = rewards.sum(axis=1)
+        self._within_sq = _within_policy_squared_deviations(self._returns, arr.policy_index)
         step_of_reward = np.minimum(np.arange(L), T - 1)
         # per-decision: sum rewards into their prefix step (rewards past T fold into step T-1)
         self._step_rewards = np.zeros((N, T))
@@ -305,7 +317,7 @@ class ReturnEstimator:
         log_w = self.mixture.log_p_policies - self._log_q_prefix[:, -1]
         w = normalized_weights(log_w, axis=-1)
         u = np.mean(w * self._returns, axis=-1)
-        return Estimate(u, np.exp(log_ess(log_w)), u)
+        return Estimate(u, np.exp(log_ess(log_w)), u, self._standard_error(w))
 
     def ess(self, theta: np.ndarray) -> np.ndarray:
         """ESS(theta) = N / (1 + Var(w~)) (Section 5), shape (K,) or scalar."""
@@ -353,7 +365,7 @@ class ReturnEstimator:
         self.evaluations += batch.shape[0]
         if batch.shape[0] > self.chunk:
             parts = [self._evaluate(batch[i : i + self.chunk], baseline) for i in range(0, batch.shape[0], self.chunk)]
-            return Estimate(*(np.concatenate([getattr(p, f) for p in parts]) for f in ("u_hat", "ess", "u_hat_plain")))
+            return Estimate(*(np.concatenate([getattr(p, f) for p in parts]) for f in ("u_hat", "ess", "u_hat_plain", "se")))
         return self._evaluate(batch, baseline)
 
     def _evaluate(self, batch: np.ndarray, baseline: bool) -> Estimate:
@@ -361,25 +373,26 @@ class ReturnEstimator:
         log_w_prefix = self._log_w_tm(batch)  # (K, T, N)
         log_w = log_w_prefix[:, -1, :]
         ess = np.exp(log_ess(log_w))
+        se = self._standard_error(normalized_weights(log_w, axis=-1))
         N = log_w.shape[1]
         if cfg.estimate == "trajectory":
             w = _weights(log_w, cfg.weighting)  # (K, N)
             h = np.broadcast_to(self._returns, w.shape)
             plain = np.mean(w * h, axis=1)
             if cfg.baseline_depth == 0 or not baseline:
-                return Estimate(plain, ess, plain)
+                return Estimate(plain, ess, plain, se)
             g = np.stack([self._trajectory_scores(th) for th in batch])  # (K, N, n)
             u = baselined_mean(w, g, h[..., None], cfg.baseline_depth, cfg.ridge, cfg.baseline_folds,
                                shrinkage=cfg.baseline_shrinkage, centre=self._wis)[..., 0]
             if self._clip:
                 u = np.clip(u, self._returns.min(), self._returns.max())
-            return Estimate(u, ess, plain)
+            return Estimate(u, ess, plain, se)
         # per-decision: one weighted mean per step (axis N), summed over steps
         w = _weights(log_w_prefix, cfg.weighting)  # (K, T, N)
         h = np.broadcast_to(self._step_rewards_tm, w.shape)  # (K, T, N)
         plain = np.mean(w * h, axis=2).sum(axis=1)
         if cfg.baseline_depth == 0 or not baseline:
-            return Estimate(plain, ess, plain)
+            return Estimate(plain, ess, plain, se)
         K, T = w.shape[:2]
         g = self._score_buffer(K, T, N)
         for k, th in enumerate(batch):
@@ -398,7 +411,16 @@ class ReturnEstimator:
         ).reshape(K, T)
         if self._clip:
             u = np.clip(u, self._step_min, self._step_max)
-        return Estimate(u.sum(axis=1), ess, plain)
+        return Estimate(u.sum(axis=1), ess, plain, se)
+
+    def _standard_error(self, w: np.ndarray) -> np.ndarray:
+        """:attr:`Estimate.se` for mean-1 trajectory weights w~ of shape (K, N); shape (K,)."""
+        N = w.shape[-1]
+        u = w @ self._returns / N
+        delta = np.sqrt(np.einsum("kn,kn->k", w * w, (self._returns - u[:, None]) ** 2)) / N
+        ess = np.sum(w, axis=-1) ** 2 / np.sum(w * w, axis=-1)
+        noise = np.sqrt(np.maximum(w @ self._within_sq / N, 0.0) / ess)
+        return np.maximum(delta, noise)
 
     def _score_buffer(self, K: int, T: int, N: int) -> np.ndarray:
         """A (K, T, N, n) scratch array for prefix scores, kept between evaluations.
@@ -444,19 +466,23 @@ class ReturnEstimator:
         return np.einsum("tn,tnk->k", w * centred, scores) / w.shape[1]
 
     def fd_grad_u_hat(
-        self, theta: np.ndarray, step: float = 1e-4, scheme: str = "central", u_center: float | None = None
+        self, theta: np.ndarray, step: float = 1e-4, scheme: str = "central", u_center: float | None = None,
+        objective=None,
     ) -> tuple[np.ndarray, float]:
-        """Finite-difference gradient of the full U_hat (with its baseline).
+        """Finite-difference gradient of the full U_hat (with its baseline), or of ``objective(U_hat, ESS)``.
 
         The perturbed thetas go through one batched evaluation: 2n of them for
         ``scheme="central"``, n for ``"forward"`` (plus theta itself unless
         ``u_center`` is given).
 
+        ``objective``, if given, maps an :class:`Estimate` of K thetas to the values
+        (shape (K,)) differentiated (``u_center`` is then that value at theta).
+
         Returns
         -------
         grad : ndarray, shape (n,)
         u_hat : float
-            U_hat(theta).
+            U_hat(theta) (the objective at theta when ``objective`` is given).
         """
         theta = np.asarray(theta, dtype=float)
         n = theta.size
@@ -464,15 +490,19 @@ class ReturnEstimator:
         plus = theta + np.diag(h)
         if scheme == "central":
             pts = np.concatenate([plus, theta - np.diag(h)] + ([] if u_center is not None else [theta[None]]))
-            u = self.evaluate(pts).u_hat
+            u = self._values(pts, objective)
             centre = u_center if u_center is not None else float(u[2 * n])
             return (u[:n] - u[n : 2 * n]) / (2.0 * h), centre
         if scheme != "forward":
             raise ValueError(f"scheme must be 'central' or 'forward', got {scheme!r}")
         pts = plus if u_center is not None else np.concatenate([plus, theta[None]])
-        u = self.evaluate(pts).u_hat
+        u = self._values(pts, objective)
         centre = u_center if u_center is not None else float(u[n])
         return (u[:n] - centre) / h, centre
+
+    def _values(self, pts: np.ndarray, objective) -> np.ndarray:
+        e = self.evaluate(pts)
+        return e.u_hat if objective is None else objective(e)
 
 
 def _prefix_sum(a: np.ndarray, axis: int, out: np.ndarray | None = None) -> np.ndarray:
@@ -489,6 +519,15 @@ def _prefix_sum(a: np.ndarray, axis: int, out: np.ndarray | None = None) -> np.n
     for t in range(1, src.shape[0]):
         np.add(dst[t - 1], src[t], out=dst[t])
     return out
+
+
+def _within_policy_squared_deviations(R: np.ndarray, policy_index: np.ndarray) -> np.ndarray:
+    """d_i^2 = n_j / (n_j - 1) (R_i - R_bar_j)^2 for trial i of policy j; 0 for single-trial policies."""
+    J = int(policy_index.max()) + 1
+    n = np.bincount(policy_index, minlength=J).astype(float)
+    mean = np.bincount(policy_index, weights=R, minlength=J) / np.maximum(n, 1.0)
+    correction = np.where(n > 1, n / np.maximum(n - 1.0, 1.0), 0.0)
+    return correction[policy_index] * (R - mean[policy_index]) ** 2
 
 
 def _frozen(a: np.ndarray) -> np.ndarray:

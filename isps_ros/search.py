@@ -32,7 +32,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from isps_ros.estimators import EstimatorConfig, ReturnEstimator
+from isps_ros.estimators import Estimate, EstimatorConfig, ReturnEstimator
 from isps_ros.policies import Policy
 from isps_ros.trial import TrialMemory
 
@@ -151,6 +151,8 @@ class SearchResult:
     threshold: float
     ess_checks: int = 0
     path: list = field(default_factory=list)
+    #: the value of the search's objective at ``theta`` (U_hat itself for ``ours``)
+    objective: float = float("nan")
 
     def diagnostics(self) -> dict[str, float]:
         """The numeric fields, for logs and progress messages."""
@@ -189,23 +191,38 @@ class ESSSearch:
             self._estimator.refresh()
         return self._estimator
 
+    def objective(self, e: Estimate) -> np.ndarray:
+        """What the search maximises at the K thetas of an estimate, shape (K,); ours: U_hat itself."""
+        return e.u_hat
+
+    def prepare(self, est: ReturnEstimator) -> None:
+        """Called once per search with the refreshed estimator (hook for subclasses)."""
+
+    def admissible(self, est: ReturnEstimator, theta: np.ndarray, thr: float) -> bool:
+        """May the ascent step to ``theta``?  Ours: ESS(theta) >= thr (the ESS search region)."""
+        return thr <= 0 or float(est.ess(theta)) >= thr
+
     def candidates(self, memory: TrialMemory) -> np.ndarray:
         """Candidate starting points, shape (C, n): all past policies, or the last one."""
         thetas = memory.policy_thetas
         return thetas if self.config.memory else thetas[-1:]
 
-    def search(self, memory: TrialMemory) -> SearchResult:
-        """Find the next theta (Section 5)."""
+    def search(self, memory: TrialMemory, threshold: float | None = None) -> SearchResult:
+        """Find the next theta (Section 5).
+
+        ``threshold`` (absolute ESS) replaces the configured one for this call.
+        """
         cfg = self.config
         est = self.estimator(memory)
+        self.prepare(est)
         evals0 = est.evaluations
         checks0 = est.ess_checks
-        thr = cfg.threshold(memory.n_trials)
+        thr = cfg.threshold(memory.n_trials) if threshold is None else min(float(threshold), memory.n_trials)
         cands = self.candidates(memory)
         rank = est.rank_past_policies()
         if not cfg.memory:
             rank = est.evaluate(cands, baseline=False)
-        order = np.argsort(-rank.u_hat, kind="stable")
+        order = np.argsort(-self.objective(rank), kind="stable")
         feasible = [int(i) for i in order if rank.ess[i] >= thr]
         if not feasible:  # nothing meets the threshold: start from the highest-ESS candidate
             feasible = [int(np.argmax(rank.ess))]
@@ -216,7 +233,7 @@ class ESSSearch:
         for c in feasible[: cfg.n_starts]:
             tried += 1
             start = est.evaluate(cands[c])
-            u0 = float(start.u_hat[0])
+            u0 = float(self.objective(start)[0])
             theta, u, ess, inner, reason, rej, path = self._ascend(est, cands[c], u0, start.ess[0], thr, evals0)
             total_inner += inner
             total_rej += rej
@@ -228,9 +245,13 @@ class ESSSearch:
             if cfg.max_evaluations and est.evaluations - evals0 >= cfg.max_evaluations:
                 break
         theta, u, ess, u0, reason, path = best
+        objective_value = u
+        if type(self).objective is not ESSSearch.objective:  # report U_hat itself, not the objective
+            u = float(est.evaluate(theta).u_hat[0])
         return SearchResult(
             theta=np.array(theta),
             u_hat=float(u),
+            objective=float(objective_value),
             ess=float(ess),
             start_u_hat=float(u0),
             candidates_tried=tried,
@@ -246,7 +267,8 @@ class ESSSearch:
     def _direction(self, est: ReturnEstimator, theta: np.ndarray, u: float) -> np.ndarray:
         if self.config.step_direction == "analytic":
             return est.grad_u_hat(theta)
-        return est.fd_grad_u_hat(theta, self.config.fd_step, self.config.fd_scheme, u_center=u)[0]
+        return est.fd_grad_u_hat(theta, self.config.fd_step, self.config.fd_scheme, u_center=u,
+                                 objective=self.objective)[0]
 
     def _ascend(self, est, theta, u, ess, thr, evals0):
         """Gradient ascent with an Armijo line search, constrained to ESS >= thr."""
@@ -272,13 +294,12 @@ class ESSSearch:
             accepted = False
             for _ in range(cfg.max_backtracks):
                 trial = theta + a * g
-                ess_new = float(est.ess(trial)) if thr > 0 else np.inf  # cheap: no baseline
-                if ess_new < thr:
+                if not self.admissible(est, trial, thr):  # cheap: no baseline
                     rejections += 1
                     a *= cfg.armijo_beta
                     continue
                 e = est.evaluate(trial)
-                u_new, ess_new = float(e.u_hat[0]), float(e.ess[0])
+                u_new, ess_new = float(self.objective(e)[0]), float(e.ess[0])
                 if np.isfinite(u_new) and u_new >= u + cfg.armijo_c * a * gnorm**2:
                     accepted = True
                     break
