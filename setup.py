@@ -27,11 +27,11 @@ setup(
         ],
         # colcon: the test of the ament_python layout builds the package with colcon
         "test": [
-            "pytest", "pytest-timeout", "rosbags", "matplotlib", "cma",
+            "pytest", "pytest-timeout", "rosbags", "matplotlib", "cma", "scikit-optimize",
             "colcon-core", "colcon-ros", "colcon-python-setup-py", "colcon-library-path",
         ],
-        "comparators": ["cma"],
-        "experiments": ["matplotlib", "cma"],
+        "comparators": ["cma", "scikit-optimize"],
+        "experiments": ["matplotlib", "cma", "scikit-optimize"],
     },
     zip_safe=True,
     maintainer="isps_ros developers",

@@ -1,8 +1,8 @@
 """The ``isps`` command line: one subcommand per function, registered on one subparsers object.
 
     isps evaluate --testbed cartpole --theta 1 2 25 4 0.5 --trials 100 --seed 0 [--json]
-    isps offline --bag run.mcap [--bag more.mcap] --algorithm ours [--ess-threshold 3] [--json]
-    isps experiment --testbed lqr --algorithm ours --initial-policy 0 --seed 0 --csv run.csv
+    isps offline --bag run.mcap [--bag more.mcap] [--algorithm isps] [--ess-threshold 3] [--json]
+    isps experiment --testbed lqr [--algorithm isps] [--initial-policy 0 | --initial-theta V ...] --seed 0 --csv run.csv
     isps reproduce [--quick] [--testbed ...] [--algorithm ...] [--initial-policy 0-9] [--out DIR]
 
 To add a subcommand, write ``add_<name>_parser(subparsers)`` that registers its
@@ -126,8 +126,8 @@ def config_overrides(args: argparse.Namespace) -> dict:
     return {k[4:]: v for k, v in vars(args).items() if k.startswith("cfg_")}
 
 
-def offline(bags: list[str], algorithm: str = "ours", seed: int = 0, **overrides) -> dict:
-    """Learn from recorded bags alone: the learner's proposal from their trials.
+def offline(bags: list[str], algorithm: str = "isps", seed: int = 0, **overrides) -> dict:
+    """Learn from recorded bags alone: the learner's final policy (``Learner.recommend``) from their trials.
 
     Returns
     -------
@@ -157,7 +157,7 @@ def offline(bags: list[str], algorithm: str = "ours", seed: int = 0, **overrides
     config = make_config(algorithm, **overrides)
     session = LearnerSession(RunConfig(testbed=testbed, algorithm=algorithm, iterations=1, seed=seed), config)
     lines = session.restore(contents)
-    prop = session.learner.propose(session.memory)
+    prop = session.learner.recommend(session.memory)
     d = prop.diagnostics
     return {
         "testbed": testbed,
@@ -206,7 +206,7 @@ def add_offline_parser(subparsers) -> argparse.ArgumentParser:
     )
     p.add_argument("--bag", required=True, action="append", metavar="FILE",
                    help="an MCAP bag recorded by the learner node (repeat for several)")
-    p.add_argument("--algorithm", default="ours", choices=list(ALGORITHMS), help="registered learner (default ours)")
+    p.add_argument("--algorithm", default="isps", choices=list(ALGORITHMS), help="registered learner (default isps)")
     p.add_argument("--seed", type=int, default=0, help="learner seed (default 0; the search learners ignore it)")
     p.add_argument("--json", action="store_true", help="print the result as one JSON object")
     add_config_flags(p)
@@ -244,7 +244,8 @@ def _run_experiment(args: argparse.Namespace, parser: argparse.ArgumentParser) -
         parser.error("--initial-policy must index the 10-policy pool (0..9)")
     try:
         rows, meta = ex.run_experiment(args.testbed, args.algorithm, args.initial_policy, args.seed,
-                                       args.iterations, args.trials_per_iteration, config_overrides(args))
+                                       args.iterations, args.trials_per_iteration, config_overrides(args),
+                                       initial_theta=args.initial_theta)
     except ValueError as exc:
         print(f"isps experiment: error: {exc}", file=sys.stderr)
         return 2
@@ -270,10 +271,13 @@ def add_experiment_parser(subparsers) -> argparse.ArgumentParser:
         "the seeds and config) and FILE's .json sidecar.",
     )
     p.add_argument("--testbed", required=True, choices=TESTBEDS, help="testbed of the paper's appendix")
-    p.add_argument("--algorithm", required=True, choices=list(ALGORITHMS), help="registered learner")
+    p.add_argument("--algorithm", default="isps", choices=list(ALGORITHMS), help="registered learner (default isps)")
     p.add_argument("--initial-policy", type=int, default=0, metavar="K", help="index into the pool, 0..9 (default 0)")
+    p.add_argument("--initial-theta", type=float, nargs="+", metavar="V",
+                   help="start from this theta (the paper's parameterisation) instead of pool policy K; "
+                   "K still sets the simulator seed")
     p.add_argument("--csv", default="", metavar="FILE",
-                   help="output CSV (default runs/<testbed>__<algorithm>__p<K>__s<seed>.csv)")
+                   help="output CSV (default runs/<testbed>__<algorithm>__p<K>__s<seed>.csv; ptheta with --initial-theta)")
     _experiment_common(p)
     p.set_defaults(func=_run_experiment, subparser=p)
     return p
@@ -299,7 +303,7 @@ def _run_reproduce(args: argparse.Namespace, parser: argparse.ArgumentParser) ->
     if any(not 0 <= k < 10 for k in kw.get("initial_policies", [])):
         parser.error("--initial-policy values must index the 10-policy pool (0..9)")
     out = args.out or ("runs/quick" if args.quick else "runs/reproduce")
-    cfg = ex.ExperimentConfig(**kw, trials_per_iteration=args.trials_per_iteration, seed=args.seed,
+    cfg = ex.ExperimentConfig(**kw, trials_per_iteration=args.trials_per_iteration, seeds=list(args.seed),
                               workers=args.workers, out=out, overrides=config_overrides(args))
     t0 = time.perf_counter()
     info = ex.reproduce(cfg, figures=args.figures or None)
@@ -322,11 +326,12 @@ def add_reproduce_parser(subparsers) -> argparse.ArgumentParser:
     p.add_argument("--quick", action="store_true",
                    help="smoke grid: lqr+cartpole, ours/ps/gp, policies 0-1, 10 iterations (out runs/quick)")
     p.add_argument("--testbed", dest="testbeds", nargs="+", choices=TESTBEDS, help="testbeds (default all four)")
-    p.add_argument("--algorithm", dest="algorithms", nargs="+", metavar="A", help="algorithms (default all 14)")
+    p.add_argument("--algorithm", dest="algorithms", nargs="+", metavar="A", help="algorithms (default: every registered one)")
     p.add_argument("--initial-policy", nargs="+", metavar="K", help="pool indices, e.g. 0-9 or 0 3 5 (default 0-9)")
     p.add_argument("--iterations", type=_positive_int, default=None, help="iterations per run (default 50)")
     p.add_argument("--trials-per-iteration", type=_positive_int, default=10, help="trials per iteration M (default 10)")
-    p.add_argument("--seed", type=int, default=0, help="learner seed of every run (default 0)")
+    p.add_argument("--seed", type=int, nargs="+", default=[0],
+                   help="learner seeds; each run of the grid runs once per seed (default 0)")
     p.add_argument("--workers", type=_positive_int, default=2, help="worker processes (default 2)")
     p.add_argument("--out", default="", help="directory of the run CSVs and results.md (default runs/reproduce)")
     p.add_argument("--figures", default="", help="directory of the PNGs and summary.csv (default: OUT)")

@@ -24,7 +24,8 @@ from isps_ros import launch
 
 
 def plot_learning_curve(bag_path, png_path, title: str = "") -> Path:
-    """Mean return per iteration from a bag's progress messages (and every trial's return)."""
+    """Mean return per iteration from a bag's progress messages (and every trial's return), with the
+    return the learner predicted for each iteration's policy (its calibration)."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -42,9 +43,11 @@ def plot_learning_curve(bag_path, png_path, title: str = "") -> Path:
                label="trial return")
     it = [p["iteration"] for p in prog]
     ax.plot(it, [p["mean_return"] for p in prog], "o-", color="tab:blue", label="mean return of the iteration")
-    u = [(p["iteration"] + 1, p["u_hat"]) for p in prog if isinstance(p.get("u_hat"), float) and np.isfinite(p["u_hat"])]
+    u = [(p["iteration"], p["predicted_return"]) for p in prog
+         if isinstance(p.get("predicted_return"), float) and np.isfinite(p["predicted_return"])]
     if u:
-        ax.plot(*zip(*u), "s--", color="tab:orange", alpha=0.8, label="U_hat of the next policy")
+        ax.plot(*zip(*u), "s--", color="tab:orange", alpha=0.8,
+                label="predicted for the iteration's policy when it was chosen")
     ax.set_xlabel("iteration")
     ax.set_ylabel("return")
     ax.set_title(title or f"{c.testbed}: {len(c.trials)} trials")
@@ -59,6 +62,7 @@ def plot_learning_curve(bag_path, png_path, title: str = "") -> Path:
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(prog="scripts/demo", description=__doc__.splitlines()[0])
     ap.add_argument("--testbed", default="cartpole")
+    ap.add_argument("--algorithm", default="isps", help="registered learner (default isps; ours is the paper's method)")
     ap.add_argument("--iterations", type=int, default=20)
     ap.add_argument("--initial-policy", type=int, default=1,
                     help="index into the testbed's initial-policy pool (default 1: cartpole pool "
@@ -73,7 +77,7 @@ def main(argv=None) -> int:
     bag = out / "run.mcap"
     domain = int(os.environ.get("ISPS_DEMO_DOMAIN_ID", str(1 + os.getpid() % 100)))
     env = launch.ros_env(domain)
-    print(f"demo: {a.testbed}, {a.iterations} iterations x {a.trials} trials, learner 'ours' seed {a.seed}, "
+    print(f"demo: {a.testbed}, {a.iterations} iterations x {a.trials} trials, learner '{a.algorithm}' seed {a.seed}, "
           f"initial policy {a.initial_policy} of the pool; "
           f"ROS_DOMAIN_ID {domain}; output {out}", flush=True)
     t0 = time.monotonic()
@@ -82,7 +86,8 @@ def main(argv=None) -> int:
         learner = None
         try:
             learner = launch.start("learner", {
-                "testbed": a.testbed, "iterations": a.iterations, "trials_per_iteration": a.trials,
+                "testbed": a.testbed, "algorithm": a.algorithm, "iterations": a.iterations,
+                "trials_per_iteration": a.trials,
                 "seed": a.seed, "bag": str(bag), "final_json": str(out / "run.final.json"),
                 "initial_policy": a.initial_policy}, env=env)
             status = learner.wait(timeout=a.timeout)
@@ -101,7 +106,7 @@ def main(argv=None) -> int:
         print(f"demo: the learner exited with status {status}; see the log above and {out / 'sim.log'}", flush=True)
         return status or 1
     png = plot_learning_curve(bag, out / "learning_curve.png",
-                              f"{a.testbed} / ours: {a.iterations} iterations x {a.trials} trials over ROS 2")
+                              f"{a.testbed} / {a.algorithm}: {a.iterations} iterations x {a.trials} trials over ROS 2")
     import json
 
     final = json.loads((out / "run.final.json").read_text())

@@ -46,9 +46,9 @@ from isps_ros.learners import ALGORITHMS, make_config, spec_for
 from isps_ros.testbeds import TESTBEDS, make
 
 #: Columns every run CSV starts with (then ``theta_0..theta_{n-1}``, then the optional ones).
-BASE_COLUMNS = ("iteration", "trials", "mean_return")
-#: Search learners (ISPSLearner) add the proposal's estimate and effective sample size.
-SEARCH_COLUMNS = ("u_hat", "ess")
+BASE_COLUMNS = ("iteration", "trials", "mean_return", "return_se")
+#: Search learners (isps, ours, ps*) add the proposal's estimate and effective sample size.
+SEARCH_COLUMNS = ("u_hat", "ess", "predicted")
 #: Trial counts at which docs/results.md reports the mean return.
 REPORT_TRIALS = (100, 250, 500)
 
@@ -67,8 +67,8 @@ class ExperimentConfig:
     iterations: int = 50
     #: trials per iteration M (Section 8: M = 10)
     trials_per_iteration: int = 10
-    #: learner seed of every run (the simulator seed is 1000 * seed + initial_policy)
-    seed: int = 0
+    #: learner seeds; every (testbed, algorithm, initial policy) runs once per seed (simulator seed 1000 * seed + policy)
+    seeds: list = field(default_factory=lambda: [0])
     #: worker processes (the machine has 2 cores)
     workers: int = 2
     #: output directory of the run CSVs, summary.csv, results.md and the figures
@@ -98,10 +98,10 @@ def applicable_overrides(algorithm: str, overrides: dict) -> dict:
 
 
 def is_search(algorithm: str) -> bool:
-    """True for the search learners (ours, its ablations and ps*), which report u_hat and ess."""
-    from isps_ros.learners.ours import ISPSLearner
+    """True for the search learners (isps, ours, its ablations and ps*), which report u_hat and ess."""
+    from isps_ros.search import SearchConfig
 
-    return spec_for(algorithm).learner is ISPSLearner
+    return issubclass(spec_for(algorithm).config, SearchConfig)
 
 
 def columns_of(testbed: str, algorithm: str) -> list[str]:
@@ -128,12 +128,15 @@ def rows_from_reports(testbed: str, algorithm: str, reports: Sequence) -> list[d
     Returns
     -------
     list of dict
-        One per report.  ``trials`` is the cumulative number of trials run; ``theta_i``
+        One per report.  ``trials`` is the cumulative number of trials run; ``return_se``
+        the standard error of ``mean_return`` (std of the iteration's returns / sqrt(M)); ``theta_i``
         the policy run at that iteration (the mean of the policies run when there are
         several, i.e. CMA-ES's candidates; ``n_policies`` says how many);
         ``u_hat``/``ess`` are the diagnostics of the proposal that chose this
         iteration's policy (the previous report's ``next_diagnostics``; NaN on
-        iteration 1, the initial policy); ``true_return`` (LQR) is the closed-form
+        iteration 1, the initial policy), ``predicted`` the return it predicted for
+        it (:attr:`IterationReport.predicted`; ``u_hat`` for ``ours``), to compare with
+        ``mean_return``, the realised one; ``true_return`` (LQR) is the closed-form
         expected return of the policy run (the mean over the policies run).
     """
     rows = []
@@ -143,12 +146,15 @@ def rows_from_reports(testbed: str, algorithm: str, reports: Sequence) -> list[d
     for rep in reports:
         cumulative += len(rep.trials)
         thetas = np.asarray(rep.thetas, dtype=float).reshape(len(rep.thetas), -1)
-        row = {"iteration": int(rep.iteration), "trials": int(cumulative), "mean_return": float(rep.mean_return)}
+        R = np.array([t.discounted_return() for t in rep.trials])
+        row = {"iteration": int(rep.iteration), "trials": int(cumulative), "mean_return": float(rep.mean_return),
+               "return_se": float(np.std(R, ddof=1) / math.sqrt(R.size)) if R.size > 1 else math.nan}
         for i, v in enumerate(thetas.mean(axis=0)):
             row[f"theta_{i}"] = float(v)
         if search:
             row["u_hat"] = float(previous.get("u_hat", math.nan))
             row["ess"] = float(previous.get("ess", math.nan))
+            row["predicted"] = float(rep.predicted)
         if testbed == "lqr":
             from isps_ros.testbeds.lqr import lqr_expected_return
 
@@ -167,13 +173,27 @@ def _pool(testbed: str) -> tuple:
 
 
 def run_metadata(testbed: str, algorithm: str, initial_policy: int, seed: int, iterations: int,
-                 trials_per_iteration: int, overrides: dict | None = None) -> dict:
-    """Everything that determines a run's CSV: names, seeds, theta0 and the learner config."""
+                 trials_per_iteration: int, overrides: dict | None = None,
+                 initial_theta: Sequence[float] | None = None) -> dict:
+    """Everything that determines a run's CSV: names, seeds, theta0 and the learner config.
+
+    ``initial_theta`` replaces pool entry ``initial_policy`` as theta0 (which still sets the
+    simulator seed); the run name then says ``ptheta`` instead of ``p<K>``.
+    """
     overrides = dict(overrides or {})
     config = make_config(algorithm, trials_per_iteration=int(trials_per_iteration), **overrides)
-    theta0 = _pool(testbed)[int(initial_policy)]  # the Section-7 pool, drawn once per process
+    if initial_theta is not None and len(initial_theta):
+        theta0 = tuple(float(v) for v in initial_theta)
+        n = len(make(testbed).policy.param_names)
+        if len(theta0) != n or not all(math.isfinite(v) for v in theta0):
+            raise ValueError(f"initial theta for {testbed} needs {n} finite values "
+                             f"({', '.join(make(testbed).policy.param_names)}), got {list(theta0)}")
+        name = run_name(testbed, algorithm, initial_policy, seed).replace(f"__p{int(initial_policy)}__", "__ptheta__")
+    else:
+        theta0 = _pool(testbed)[int(initial_policy)]  # the Section-7 pool, drawn once per process
+        name = run_name(testbed, algorithm, initial_policy, seed)
     return {
-        "run_name": run_name(testbed, algorithm, initial_policy, seed),
+        "run_name": name,
         "testbed": testbed,
         "algorithm": algorithm,
         "initial_policy": int(initial_policy),
@@ -189,7 +209,8 @@ def run_metadata(testbed: str, algorithm: str, initial_policy: int, seed: int, i
 
 def run_experiment(testbed: str, algorithm: str, initial_policy: int = 0, seed: int = 0,
                    iterations: int = 50, trials_per_iteration: int = 10,
-                   overrides: dict | None = None) -> tuple[list[dict], dict]:
+                   overrides: dict | None = None,
+                   initial_theta: Sequence[float] | None = None) -> tuple[list[dict], dict]:
     """One learning run; returns its CSV rows and its metadata.
 
     Parameters
@@ -204,6 +225,8 @@ def run_experiment(testbed: str, algorithm: str, initial_policy: int = 0, seed: 
         Section 7: 50 and M = 10.
     overrides : dict or None
         Learner config fields (e.g. ``{"ess_threshold": 3.0}``).
+    initial_theta : sequence of float or None
+        Start here instead of at the pool policy (see :func:`run_metadata`).
 
     Returns
     -------
@@ -214,13 +237,14 @@ def run_experiment(testbed: str, algorithm: str, initial_policy: int = 0, seed: 
     """
     from isps_ros.runner import run_in_process
 
-    meta = run_metadata(testbed, algorithm, initial_policy, seed, iterations, trials_per_iteration, overrides)
+    meta = run_metadata(testbed, algorithm, initial_policy, seed, iterations, trials_per_iteration, overrides,
+                        initial_theta)
     config = make_config(algorithm, trials_per_iteration=int(trials_per_iteration), **dict(overrides or {}))
     t0 = time.perf_counter()
     reports = run_in_process(testbed, algorithm, iterations=int(iterations),
                              trials_per_iteration=int(trials_per_iteration), seed=int(seed),
                              sim_seed=meta["sim_seed"], config=config, per_trial=False,
-                             initial_policy=int(initial_policy))
+                             initial_policy=int(initial_policy), theta0=meta["theta0"])
     meta["wall_time_s"] = time.perf_counter() - t0
     return rows_from_reports(testbed, algorithm, reports), meta
 
@@ -285,8 +309,9 @@ def is_complete(path: Path, meta: dict) -> bool:
 
 
 def grid_tasks(cfg: ExperimentConfig) -> list[tuple]:
-    """(testbed, algorithm, initial_policy) of every run of the grid, in a fixed order."""
-    return [(tb, alg, int(k)) for tb in cfg.testbeds for alg in cfg.algorithms for k in cfg.initial_policies]
+    """(testbed, algorithm, initial_policy, seed) of every run of the grid, in a fixed order."""
+    return [(tb, alg, int(k), int(s)) for tb in cfg.testbeds for alg in cfg.algorithms for s in cfg.seeds
+            for k in cfg.initial_policies]
 
 
 def scouts_first(tasks: list[tuple]) -> list[tuple]:
@@ -368,13 +393,13 @@ def run_grid(cfg: ExperimentConfig, log: Callable[[str], None] | None = None) ->
     out = Path(cfg.out)
     out.mkdir(parents=True, exist_ok=True)
     todo, skipped = [], []
-    for tb, alg, k in grid_tasks(cfg):
+    for tb, alg, k, seed in grid_tasks(cfg):
         ov = applicable_overrides(alg, cfg.overrides)
-        meta = run_metadata(tb, alg, k, cfg.seed, cfg.iterations, cfg.trials_per_iteration, ov)
+        meta = run_metadata(tb, alg, k, seed, cfg.iterations, cfg.trials_per_iteration, ov)
         if is_complete(out / f"{meta['run_name']}.csv", meta):
             skipped.append(meta["run_name"])
         else:
-            todo.append((tb, alg, k, cfg.seed, cfg.iterations, cfg.trials_per_iteration, ov, str(out)))
+            todo.append((tb, alg, k, seed, cfg.iterations, cfg.trials_per_iteration, ov, str(out)))
     todo = scouts_first(todo)
     log(f"grid: {len(todo) + len(skipped)} runs, {len(skipped)} already complete in {out}, "
         f"{len(todo)} to run on {cfg.workers} worker(s)")
@@ -425,7 +450,7 @@ def load_runs(out: Path | str, cfg: ExperimentConfig | None = None) -> dict:
     out = Path(out)
     runs: dict[tuple, list] = {}
     if cfg is not None:
-        paths = [out / f"{run_name(tb, alg, k, cfg.seed)}.csv" for tb, alg, k in grid_tasks(cfg)]
+        paths = [out / f"{run_name(tb, alg, k, s)}.csv" for tb, alg, k, s in grid_tasks(cfg)]
         paths = [p for p in paths if p.exists()]
     else:
         paths = sorted(out.glob("*__*__p*__s*.csv"))
@@ -460,6 +485,44 @@ def summarise(runs: dict) -> list[dict]:
                 row["true_mean"] = row["true_stderr"] = row["true_median"] = math.nan
             out.append(row)
     return out
+
+
+def calibration_summary(runs: dict) -> list[dict]:
+    """Per (testbed, algorithm) with predictions: how far the predictions were from the realised returns.
+
+    For each run, its optimism is the mean over iterations 2.. of ``predicted -
+    mean_return`` (:func:`isps_ros.session.calibration`).  Returned per (testbed,
+    algorithm): ``optimism`` (mean over runs), ``optimism_se`` (its standard error over
+    runs), ``return_se`` (the mean standard error of one iteration's realised mean
+    return) and ``n_runs``.  Algorithms without a ``predicted`` column are left out.
+    """
+    from isps_ros.session import calibration
+
+    out = []
+    for (tb, alg), lists in sorted(runs.items(), key=lambda kv: (TESTBEDS.index(kv[0][0]), list(ALGORITHMS).index(kv[0][1]))):
+        if "predicted" not in lists[0][0]:
+            continue
+        per_run = [calibration([r["predicted"] for r in rows], [r["mean_return"] for r in rows])["optimism"]
+                   for rows in lists]
+        per_run = np.array([v for v in per_run if math.isfinite(v)])
+        se = np.array([r["return_se"] for rows in lists for r in rows if math.isfinite(r.get("return_se", math.nan))])
+        n = per_run.size
+        out.append({"testbed": tb, "algorithm": alg, "n_runs": n,
+                    "optimism": float(per_run.mean()) if n else math.nan,
+                    "optimism_se": float(per_run.std(ddof=1) / math.sqrt(n)) if n > 1 else math.nan,
+                    "return_se": float(se.mean()) if se.size else math.nan})
+    return out
+
+
+def calibration_table(rows: list[dict]) -> str:
+    """Markdown table of :func:`calibration_summary`."""
+    lines = ["| testbed | algorithm | runs | optimism: mean of predicted - realised (± s.e. over runs) | "
+             "s.e. of one iteration's realised mean | within 1 s.e. |", "|---|---|---|---|---|---|"]
+    for r in rows:
+        ok = "yes" if abs(r["optimism"]) <= r["return_se"] else "no"
+        lines.append(f"| {r['testbed']} | {r['algorithm']} | {r['n_runs']} | {_fmt(r['optimism'], r['optimism_se'])} | "
+                     f"{_fmt(r['return_se'], math.nan)} | {ok} |")
+    return "\n".join(lines) + "\n"
 
 
 SUMMARY_COLUMNS = ("testbed", "algorithm", "iteration", "trials", "n_runs", "mean", "stderr", "median",
@@ -557,7 +620,8 @@ def reproduce(cfg: ExperimentConfig, figures: str | None = None, log: Callable[[
     summary = summarise(runs)
     fig_dir = Path(figures or cfg.out)
     write_summary(fig_dir / "summary.csv", summary)
-    _atomic_write(Path(cfg.out) / "results.md", results_tables(summary))
+    calib = calibration_table(calibration_summary(runs))
+    _atomic_write(Path(cfg.out) / "results.md", results_tables(summary) + "\n### calibration\n\n" + calib)
     info["figures"] = [str(p) for p in plots.plot_all(summary, fig_dir)]
     info["summary"] = str(fig_dir / "summary.csv")
     info["results"] = str(Path(cfg.out) / "results.md")
@@ -570,5 +634,5 @@ QUICK = dict(testbeds=["lqr", "cartpole"], algorithms=["ours", "ps", "gp"], init
 
 __all__ = ["BASE_COLUMNS", "ExperimentConfig", "QUICK", "REPORT_TRIALS", "columns_of", "format_progress",
            "grid_tasks", "is_complete", "load_runs", "read_run", "read_summary", "reproduce", "results_tables",
-           "rows_from_reports", "run_experiment", "run_grid", "run_metadata", "run_name", "sim_seed_of",
+           "rows_from_reports", "run_experiment", "calibration_summary", "calibration_table", "run_grid", "run_metadata", "run_name", "sim_seed_of",
            "summarise", "write_run", "write_summary"]

@@ -28,8 +28,8 @@ class RunConfig:
 
     #: testbed of the paper's appendix: lqr, cartpole, mountain_car or acrobot
     testbed: str = "lqr"
-    #: registered learner name (isps_ros.learners.ALGORITHMS), e.g. ours, ps, cmaes
-    algorithm: str = "ours"
+    #: registered learner name (isps_ros.learners.ALGORITHMS): isps (the product's), ours (the paper's), ps, cmaes, bo, ...
+    algorithm: str = "isps"
     #: iterations of the run in total, counting the initial policy's batch and any resumed from replay bags
     iterations: int = 10
     #: seed of the learner's random generator (np.random.default_rng(seed))

@@ -68,6 +68,8 @@ class IterationReport:
         The proposal made after the iteration.
     next_diagnostics : dict
         Its diagnostics (``u_hat``, ``ess``, ...).
+    predicted : float
+        See the attribute; ``mean_return`` is the realised value it is compared with.
     """
 
     iteration: int
@@ -78,6 +80,10 @@ class IterationReport:
     total_trials: int
     next_theta: np.ndarray
     next_diagnostics: dict[str, float]
+    #: the return the learner predicted for this iteration's policy when it proposed it
+    #: (``predicted``, else ``u_hat`` of that proposal; NaN for the initial policy and
+    #: for learners that predict nothing)
+    predicted: float = float("nan")
 
     @property
     def theta(self) -> np.ndarray:
@@ -144,6 +150,8 @@ class LearnerSession:
         self._final_n = 0
         #: trials accepted after the final policy (in flight when the run ended)
         self.late_trials = 0
+        #: policy id -> the return predicted for it when it was proposed (see IterationReport.predicted)
+        self.predicted: dict[str, float] = {}
         #: what restore() loaded (policy ids renamed where needed), for a self-contained new bag
         self.restored_policies: list[wire.PolicyAnnouncement] = []
         self.restored_progress: list[dict[str, Any]] = []
@@ -265,6 +273,8 @@ class LearnerSession:
             lines.append(f"replay: iteration {nxt} has all its {n_nxt} trials but no progress report "
                          f"(the learner stopped before writing it); counted as done; iterations done so far: {nxt}")
         self.iteration = self.iterations_restored
+        if self.restored_progress:  # a learner with state between proposals takes it back (isps)
+            self.learner.restore(self.restored_progress[-1])
         return lines
 
     # ------------------------------------------------------------------ flow
@@ -286,10 +296,12 @@ class LearnerSession:
     def _propose(self) -> wire.PolicyAnnouncement:
         prop = self.learner.propose(self.memory)
         self.last_proposal = prop
-        return self._announce(prop.theta, max(1, int(prop.n_trials)), self.iteration)
+        ann = self._announce(prop.theta, max(1, int(prop.n_trials)), self.iteration)
+        self.predicted[ann.policy_id] = prediction_of(prop.diagnostics)
+        return ann
 
     def _finish(self) -> Outcome:
-        prop = self.learner.propose(self.memory)
+        prop = self.learner.recommend(self.memory)
         self.last_proposal = prop
         self.final = self._announce(prop.theta, 0, self.iteration + 1)
         self.current = self.final
@@ -357,7 +369,7 @@ class LearnerSession:
         prop = self.last_proposal
         report = IterationReport(
             finished_iteration, pids, thetas, trials, float(np.mean([t.discounted_return() for t in trials])), self.memory.n_trials,
-            np.array(prop.theta, dtype=float), dict(prop.diagnostics),
+            np.array(prop.theta, dtype=float), dict(prop.diagnostics), self.predicted.get(pids[0], float("nan")),
         )
         self.history.append(report)
         out.report = report
@@ -380,6 +392,8 @@ class LearnerSession:
             "iteration_trials": len(report.trials),
             "policy_id": self.current.policy_id if self.current is not None else "",
             "mean_return": report.mean_return,
+            "predicted_return": report.predicted,
+            "optimism": calibration([r.predicted for r in self.history], [r.mean_return for r in self.history])["optimism"],
             "u_hat": float(d.get("u_hat", float("nan"))),
             "ess": float(d.get("ess", float("nan"))),
         }
@@ -392,7 +406,7 @@ class LearnerSession:
         """One readable log line per iteration."""
         d = report.next_diagnostics
         u, e = d.get("u_hat"), d.get("ess")
-        tail = ""
+        tail = "" if not np.isfinite(report.predicted) else f" (predicted {report.predicted:.4g})"
         if u is not None:
             tail += f"  next u_hat {u:.4g}"
         if e is not None:
@@ -421,8 +435,47 @@ class LearnerSession:
             "ess": float(d["ess"]) if "ess" in d else None,
             "diagnostics": {k: float(v) for k, v in d.items() if isinstance(v, (int, float))},
             "mean_return_last_iteration": self.history[-1].mean_return if self.history else None,
+            "calibration": calibration([r.predicted for r in self.history], [r.mean_return for r in self.history]),
             "config": {k: v for k, v in self.config.__dict__.items()},
         }
 
 
-__all__ = ["LearnerSession", "IterationReport", "Outcome"]
+def prediction_of(diagnostics: dict) -> float:
+    """The return a proposal predicts for its policy: ``predicted``, else ``u_hat``, else NaN."""
+    for key in ("predicted", "u_hat"):
+        v = diagnostics.get(key)
+        if isinstance(v, (int, float)) and not isinstance(v, bool):
+            return float(v)
+    return float("nan")
+
+
+def calibration(predicted, realised) -> dict[str, Any]:
+    """Predicted against realised mean returns of a run's iterations.
+
+    Parameters
+    ----------
+    predicted, realised : sequences of float, same length
+        Per iteration (NaN predictions -- the initial policy's, a learner without
+        predictions -- are left out of the summary).
+
+    Returns
+    -------
+    dict
+        ``predicted`` and ``realised`` (lists, NaN as None), ``optimism`` (mean of
+        predicted - realised over the iterations with a prediction), ``optimism_se``
+        (its standard error) and ``n`` (that number of iterations); NaN when n = 0.
+    """
+    p = np.asarray(predicted, dtype=float)
+    r = np.asarray(realised, dtype=float)
+    gap = (p - r)[np.isfinite(p)]
+    n = int(gap.size)
+    return {
+        "predicted": [float(v) if np.isfinite(v) else None for v in p],
+        "realised": [float(v) for v in r],
+        "optimism": float(np.mean(gap)) if n else float("nan"),
+        "optimism_se": float(np.std(gap, ddof=1) / np.sqrt(n)) if n > 1 else float("nan"),
+        "n": n,
+    }
+
+
+__all__ = ["LearnerSession", "IterationReport", "Outcome", "calibration", "prediction_of"]

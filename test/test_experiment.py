@@ -30,13 +30,15 @@ def test_csv_rows_equal_the_runners_reports(tmp_path):
     reports = run_in_process("lqr", "ours", iterations=4, trials_per_iteration=5, seed=2,
                              sim_seed=ex.sim_seed_of(2, 3), per_trial=False, initial_policy=3)
     rows = _rows(path)
-    assert list(rows[0]) == ["iteration", "trials", "mean_return", "theta_0", "theta_1", "u_hat", "ess",
-                             "true_return", "n_policies"]
+    assert list(rows[0]) == ["iteration", "trials", "mean_return", "return_se", "theta_0", "theta_1", "u_hat", "ess",
+                             "predicted", "true_return", "n_policies"]
     assert len(rows) == 4
     for k, (row, rep) in enumerate(zip(rows, reports)):
         assert int(row["iteration"]) == rep.iteration == k + 1
         assert int(row["trials"]) == 5 * (k + 1)
         assert float(row["mean_return"]) == rep.mean_return
+        R = [t.discounted_return() for t in rep.trials]
+        assert float(row["return_se"]) == pytest.approx(np.std(R, ddof=1) / np.sqrt(5), rel=1e-12)
         assert [float(row["theta_0"]), float(row["theta_1"])] == list(rep.theta)
         assert float(row["true_return"]) == pytest.approx(lqr_expected_return(rep.theta))
         if k == 0:
@@ -44,6 +46,7 @@ def test_csv_rows_equal_the_runners_reports(tmp_path):
         else:
             assert float(row["u_hat"]) == reports[k - 1].next_diagnostics["u_hat"]
             assert float(row["ess"]) == reports[k - 1].next_diagnostics["ess"]
+            assert float(row["predicted"]) == reports[k - 1].next_diagnostics["u_hat"] == rep.predicted  # ours predicts U_hat
     meta = json.loads(path.with_suffix(".json").read_text())
     assert meta["seed"] == 2 and meta["sim_seed"] == ex.sim_seed_of(2, 3) and meta["initial_policy"] == 3
     assert meta["config"]["trials_per_iteration"] == 5 and "wall_time_s" in meta

@@ -89,7 +89,7 @@ SEED = {"ps": 3, "ps+b": 2}
 
 
 def test_all_names_are_registered():
-    assert set(SEARCH + GRADIENT + ("cmaes",)) == set(ALGORITHMS)
+    assert set(SEARCH + GRADIENT + ("cmaes", "isps", "bo")) == set(ALGORITHMS)
 
 
 @pytest.mark.parametrize("name", list(ALGORITHMS))

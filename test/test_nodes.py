@@ -69,8 +69,8 @@ def test_lqr_run_matches_in_process_and_replay_resumes(tmp_path, env):
         n = sum(1 for conn, _, _ in reader.messages() if conn.topic == "/isps/trial")
     assert n == final["trials"]
 
-    # determinism: the ROS run proposes what the in-process runner proposes
-    reports = run_in_process("lqr", "ours", iterations=3, trials_per_iteration=5, seed=0, sim_seed=3,
+    # determinism: the ROS run (default algorithm isps) proposes what the in-process runner proposes
+    reports = run_in_process("lqr", "isps", iterations=3, trials_per_iteration=5, seed=0, sim_seed=3,
                              sim_name="sim_lqr")
     ros_thetas = _published_thetas(bag1)
     assert len(ros_thetas) == 3

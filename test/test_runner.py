@@ -115,9 +115,9 @@ def test_options_carry_every_config_field_with_its_doc():
 
 def test_offline_cli_learns_from_the_recorded_bags(capsys):
     for tb in ("lqr", "cartpole", "mountain_car", "acrobot"):
-        assert cli_main(["offline", "--bag", str(BAGS / f"{tb}.mcap"), "--algorithm", "ours", "--json"]) == 0
-        out = json.loads(capsys.readouterr().out)
         final = json.loads((BAGS / f"{tb}.final.json").read_text())
+        assert cli_main(["offline", "--bag", str(BAGS / f"{tb}.mcap"), "--algorithm", final["algorithm"], "--json"]) == 0
+        out = json.loads(capsys.readouterr().out)
         assert out["testbed"] == tb and out["trials"] == 15 == final["trials"]
         # the bag's learner proposed exactly this after its last iteration
         np.testing.assert_allclose(out["theta"], final["theta"], rtol=1e-9)  # incremental vs fresh cache

@@ -123,9 +123,11 @@ def test_learner_interface_proposes_with_diagnostics():
 
 
 def test_scarce_data_baseline_cannot_be_exploited_by_the_search():
-    # Regression: with 10 cartpole trials and 5 coefficients per step, an unregularised
-    # matrix baseline fits the sample and the search climbed to U_hat > 0, although no
-    # cartpole return exceeds 0.  The data-matched ridge keeps the estimate honest.
+    # Regression: with 10 cartpole trials and 5 coefficients per step, a matrix baseline
+    # fitted on the uncentred rewards let the search climb to U_hat > 0 (the ridge alone
+    # left it 86 above the sample hull), although no cartpole return exceeds 0.  Fitted on
+    # the centred rewards (isps_ros/baselines.py), the estimate stays inside the hull
+    # with no ridge and no clip; the data-matched ridge and the clip are kept as guards.
     from isps_ros.testbeds import make
     from isps_ros.testbeds.pool import initial_policy_pool
 
@@ -137,12 +139,24 @@ def test_scarce_data_baseline_cannot_be_exploited_by_the_search():
     # weighted per-decision IS without a baseline is a convex combination of each
     # step's rewards, so it lies within the per-step hull; no cartpole return exceeds 0
     lo, hi = ro.rewards.min(axis=0).sum(), ro.rewards.max(axis=0).sum()
-    unregularised = ESSSearch(tb.policy, SearchConfig(baseline_shrinkage=0.0, clip_to_hull=False)).search(mem)
-    assert unregularised.u_hat > 0.0  # the failure this guards against
-    ridge_only = ESSSearch(tb.policy, SearchConfig(clip_to_hull=False)).search(mem)
-    assert ridge_only.u_hat > hi + 50.0  # the data-matched ridge alone is not enough (docs/algorithm.md)
-    res = ESSSearch(tb.policy, SearchConfig()).search(mem)
-    assert lo - 1e-9 <= res.u_hat <= hi + 1e-9
+    for kw in (dict(baseline_shrinkage=0.0, clip_to_hull=False), dict(clip_to_hull=False), {}):
+        res = ESSSearch(tb.policy, SearchConfig(**kw)).search(mem)
+        assert lo - 1e-9 <= res.u_hat <= hi + 1e-9, (kw, res.u_hat, lo, hi)
+    # the uncentred fit (centre=False) is what was exploited: far outside the hull at the same theta
+    from isps_ros.baselines import baselined_mean
+    from isps_ros.estimators import ReturnEstimator
+
+    est = ReturnEstimator(tb.policy, mem, SearchConfig(baseline_shrinkage=0.0, clip_to_hull=False).estimator_config())
+    log_w = est.log_weights(res.theta, prefix=True)  # (N, T)
+    from isps_ros.estimators import normalized_weights
+
+    w = normalized_weights(log_w.T, axis=-1)  # (T, N)
+    g = est._scores(res.theta)  # (T, N, n)
+    h = est._step_rewards_tm[..., None]
+    centred = baselined_mean(w, g.copy(), h, ridge=1e-3).sum()
+    uncentred = baselined_mean(w, g.copy(), h, ridge=1e-3, centre=False).sum()
+    assert lo - 1e-9 <= centred <= hi + 1e-9
+    assert not lo <= uncentred <= hi, uncentred
 
 
 def test_data_matched_ridge_vanishes_with_data_and_grows_when_scarce():

@@ -13,6 +13,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from isps_ros.learners.base import Learner, Proposal
+from isps_ros.learners.bo import BayesOptLearner, BOConfig
 from isps_ros.learners.cmaes import CMAESConfig, CMAESLearner
 from isps_ros.learners.gradient import (
     GPOMDPLearner,
@@ -21,6 +22,7 @@ from isps_ros.learners.gradient import (
     ISGradientConfig,
     ReinforceLearner,
 )
+from isps_ros.learners.isps import ISPSConfig, TrustRegionISPSLearner
 from isps_ros.learners.ours import ISPSLearner
 from isps_ros.policies import Policy
 from isps_ros.search import SearchConfig
@@ -49,6 +51,10 @@ def _search(name, description, **switches):
     register(AlgorithmSpec(name, ISPSLearner, SearchConfig, switches, description))
 
 
+# The product's learner (isps_ros/learners/isps.py): first, so that it is the default everywhere.
+register(AlgorithmSpec("isps", TrustRegionISPSLearner, ISPSConfig, {},
+                       "the product's learner: ours on a lower confidence bound, in a self-calibrating ESS trust region"))
+
 # The estimate form is held fixed (weighted per-decision IS) across ours/ps variants so
 # that each ablation changes exactly one of the paper's three components.
 _search("ours", "the full method: memory + matrix baseline (MAT) + ESS region")
@@ -67,6 +73,7 @@ register(AlgorithmSpec("gp", GPOMDPLearner, GradientConfig, {}, "GPOMDP with the
 register(AlgorithmSpec("isgp", ISGPOMDPLearner, ISGradientConfig, {}, "IS GPOMDP: GPOMDP from all past trials, mixture weights"))
 register(AlgorithmSpec("reinforce", ReinforceLearner, GradientConfig, {}, "REINFORCE with the optimal baseline, fixed tuned step"))
 register(AlgorithmSpec("cmaes", CMAESLearner, CMAESConfig, {}, "CMA-ES (pycma), one trial per candidate, one generation per M trials"))
+register(AlgorithmSpec("bo", BayesOptLearner, BOConfig, {}, "Bayesian optimisation (scikit-optimize GP-EI), one evaluation per M-trial batch"))
 
 
 def config_fields(name: str) -> dict[str, dataclasses.Field]:

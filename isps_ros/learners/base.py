@@ -56,3 +56,15 @@ class Learner(ABC):
     @abstractmethod
     def propose(self, memory: TrialMemory) -> Proposal:
         """The next theta to try, given every trial so far (memory is non-empty)."""
+
+    def restore(self, values: dict) -> None:
+        """Take back state kept between proposals from the last recorded progress values (resume).
+
+        ``values`` is the progress message of the last iteration a bag recorded: the
+        diagnostics of the proposal made after it, and its theta as ``theta_<name>``.
+        Default: nothing (learners whose proposals are a function of the memory).
+        """
+
+    def recommend(self, memory: TrialMemory) -> Proposal:
+        """The policy to hand over when the run ends (the final policy); default: :meth:`propose`."""
+        return self.propose(memory)

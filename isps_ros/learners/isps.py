@@ -1,0 +1,324 @@
+"""``isps``: the product's learner -- the paper's memory search made pessimistic and self-calibrating.
+
+The paper's method (``ours``, :mod:`isps_ros.learners.ours`) maximises U_hat over the
+region where the ESS reaches a fixed threshold.  Maximising a noisy estimate picks the
+theta where a few lucky trials dominate (the winner's curse): on acrobot, with an ESS of
+2 out of hundreds of 400-step trials, the proposals' U_hat exceeded the realised return
+at 243 of 245 proposals.  ``isps`` keeps everything that makes the method trial-efficient
+-- every past trial in memory, the mixture importance weights, the centred matrix
+baseline, the candidate list of all past policies, the Armijo ascent, no trial spent on
+the search -- and changes two things:
+
+1. **A lower confidence bound as the objective.**  The search maximises
+
+       LCB(theta) = U_hat(theta) - lambda * s / sqrt(ESS(theta))
+
+   where ``s`` is the pooled within-policy standard deviation of the returns in memory
+   (the noise of one trial) and ESS the whole-trajectory effective sample size (Kish's,
+   Section 5).  ``s / sqrt(ESS)`` is the standard error of a mean of ESS independent
+   trials: the penalty is ``lambda`` standard errors.  It depends on theta only through
+   the ESS, i.e. the Renyi-2 divergence between pi_theta and the mixture of past
+   policies (ESS ~= N / exp(D_2)), so it is the POIS bound (Metelli et al. 2018) with
+   the return's noise in place of its range.  It moves with the rewards as U does:
+   shift-equivariant, scale-equivariant.  Unlike the self-normalised sample variance it
+   cannot be fooled by two lucky trials that agree.
+
+2. **A trust region that calibrates itself.**  The ESS threshold is the radius of the
+   region, in the policy's own metric (an ESS ball is a Renyi-divergence ball, so one
+   setting serves gains of size 1 and of size 200).  After each batch the realised mean
+   return R_bar of the trials just run is compared with the estimate that chose them:
+
+       rho = (R_bar - U_hat(start)) / (U_hat(proposal) - U_hat(start)),
+
+   the ratio of actual to predicted improvement of classic trust-region methods
+   (Nocedal and Wright, Alg. 4.1).  rho < ``tr_eta_low``: the region shrinks (the
+   threshold is multiplied by ``tr_factor``, up to ``tr_max_fraction`` of the memory);
+   rho > ``tr_eta_high`` with the proposal on the region's boundary: it grows (the
+   threshold is divided by ``tr_factor``, down to ``tr_min_ess``).
+
+The state of the trust region (its threshold and the last proposal's prediction) is in
+every proposal's diagnostics, hence in the progress messages of a bag; :meth:`restore`
+takes it back on resume.
+
+This module never imports rclpy.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from isps_ros.estimators import Estimate
+from isps_ros.learners.base import Learner, Proposal
+from isps_ros.policies import Policy
+from isps_ros.surrogate import PolicyGP, search_box
+from isps_ros.search import ESSSearch, SearchConfig
+from isps_ros.trial import TrialMemory
+
+
+@dataclass
+class ISPSConfig(SearchConfig):
+    """Configuration of ``isps``: the search of ``ours`` plus the LCB objective and the trust region.
+
+    ``ess_threshold`` is the trust region's initial radius (absolute ESS).
+    """
+
+    #: ESS every proposal must reach (a floor for the estimate's validity; the trust region is the KL ball)
+    ess_threshold: float = 2.0
+    #: pessimism: the objective is U_hat - lcb_lambda * s(theta) / sqrt(ESS) (s: per-trial return noise)
+    lcb_lambda: float = 1.0
+    #: initial trust-region radius: trajectory KL divergence from the ascent's start, in nats
+    tr_radius: float = 1.0
+    #: smallest trust-region radius (nats)
+    tr_min_radius: float = 0.01
+    #: largest trust-region radius (nats)
+    tr_max_radius: float = 100.0
+    #: factor by which the radius shrinks or grows
+    tr_factor: float = 2.0
+    #: shrink when the realised mean is this many standard errors below the prediction
+    tr_z: float = 2.0
+    #: take a global step (GP expected improvement) when the local step's LCB gain is below this many standard errors
+    explore_below: float = 1.0
+    #: the global step's box: the testbed's pool box widened this many times (see isps_ros.surrogate.search_box)
+    box_scale: float = 2.0
+    #: initial side of the global step's own trust region (TuRBO): a box around the incumbent, as a fraction of the box
+    gp_region: float = 0.1
+    #: smallest side of that region (fraction of the box)
+    gp_region_min: float = 0.025
+    #: largest side of that region (fraction of the box)
+    gp_region_max: float = 1.0
+
+    def __post_init__(self):
+        super().__post_init__()
+        if self.ess_threshold_mode != "absolute":
+            raise ValueError("isps uses an absolute ESS threshold (ess_threshold_mode 'absolute')")
+        if not self.lcb_lambda >= 0:
+            raise ValueError(f"lcb_lambda must be >= 0, got {self.lcb_lambda!r}")
+        if not 0 < self.tr_min_radius <= self.tr_radius <= self.tr_max_radius:
+            raise ValueError("need 0 < tr_min_radius <= tr_radius <= tr_max_radius")
+        if not self.tr_factor > 1:
+            raise ValueError(f"tr_factor must be > 1, got {self.tr_factor!r}")
+        if not self.tr_z > 0:
+            raise ValueError(f"tr_z must be > 0, got {self.tr_z!r}")
+
+
+class PessimisticSearch(ESSSearch):
+    """:class:`ESSSearch` on LCB(theta) in a KL trust region around each ascent's start.
+
+    The objective is LCB(theta) = U_hat - lambda * s(theta) / sqrt(ESS) (module
+    docstring); a step is admissible when ESS(theta) >= the configured floor **and**
+    the trajectory KL divergence from the start, estimated on the start policy's own
+    trials,
+
+        D(theta) = mean_{i in start's trials} [log P(tau_i; theta_start) - log P(tau_i; theta)],
+
+    is at most ``radius`` (nats).  The dynamics cancel in the difference, so D needs
+    only the policy's log-probabilities, which the ESS check computes anyway.
+    """
+
+    def __init__(self, policy, config):
+        super().__init__(policy, config)
+        #: the trust-region radius in nats (set by the learner before each search)
+        self.radius = float(config.tr_radius)
+        self._centre: tuple[np.ndarray, np.ndarray] | None = None  # (trial rows, their log w at the start)
+        #: KL from the start of the last admissible point checked, per ascent
+        self.last_divergence = 0.0
+
+    def objective(self, e: Estimate) -> np.ndarray:
+        with np.errstate(divide="ignore"):
+            return e.u_hat - self.config.lcb_lambda * e.se
+
+    def divergence(self, est, theta: np.ndarray) -> float:
+        """D(theta) from the current ascent's start (nats), and ESS(theta)."""
+        log_w = est.log_weights(theta)
+        rows, log_w0 = self._centre
+        return float(np.mean(log_w0 - log_w[rows])), log_w
+
+    def admissible(self, est, theta, thr) -> bool:
+        from isps_ros.estimators import log_ess
+
+        est.ess_checks += 1
+        d, log_w = self.divergence(est, theta)
+        if d > self.radius or float(np.exp(log_ess(log_w))) < thr:
+            return False
+        self.last_divergence = d
+        return True
+
+    def _ascend(self, est, theta, u, ess, thr, evals0):
+        theta = np.asarray(theta, dtype=float)
+        memory = est.memory
+        j = np.flatnonzero(np.all(memory.policy_thetas == theta, axis=1))
+        rows = np.flatnonzero(np.isin(memory.arrays().policy_index, j))
+        if rows.size == 0:  # not a past policy: its neighbourhood is measured on every trial
+            rows = np.arange(memory.n_trials)
+        self._centre = (rows, est.log_weights(theta)[rows])
+        self.last_divergence = 0.0
+        return super()._ascend(est, theta, u, ess, thr, evals0)
+
+
+class TrustRegionISPSLearner(Learner):
+    """The ``isps`` learner (module docstring): pessimistic memory search in a self-calibrating trust region.
+
+    Parameters
+    ----------
+    policy : Policy
+    config : ISPSConfig
+    rng : numpy.random.Generator
+        Unused: the search is deterministic given the memory and the trust-region state.
+    """
+
+    config_class = ISPSConfig
+
+    def __init__(self, policy: Policy, config: ISPSConfig, rng: np.random.Generator):
+        super().__init__(policy, config, rng)
+        #: seed of the global step's generator (with the number of policies: deterministic given the memory)
+        self.seed = int(rng.integers(0, 2**31 - 1))
+        self.search = PessimisticSearch(policy, config)
+        #: side of the global step's region (fraction of the box), its failure count and last step
+        self.region = float(config.gp_region)
+        self._failures = 0
+        self._last_global: tuple[np.ndarray, float] | None = None
+        #: the trust region's current radius (nats of trajectory KL)
+        self.radius = float(config.tr_radius)
+        #: the last proposal: theta, U_hat predicted, KL from its start, U_hat of the start
+        self._last: tuple[np.ndarray, float, float] | None = None
+        #: the last calibration: (realised mean, z score) or None
+        self.last_calibration: tuple[float, float] | None = None
+        self.last_result = None
+
+    # ------------------------------------------------------------------ trust region
+    def _calibrate(self, memory: TrialMemory) -> None:
+        """Resize the region from the realised mean of the last proposal's trials."""
+        if self._last is None:
+            return
+        theta, predicted, divergence = self._last
+        rows = [i for i, p in enumerate(memory.policies) if np.array_equal(p.theta, theta)]
+        if not rows:
+            return  # its trials are not in yet (or never came): keep the region
+        self._last = None
+        idx = memory.arrays().policy_index
+        R = memory.returns(self.config.gamma)[np.isin(idx, rows)]
+        realised = float(np.mean(R))
+        se = float(np.std(R, ddof=1) / np.sqrt(R.size)) if R.size > 1 else 0.0
+        cfg = self.config
+        z = (realised - predicted) / max(se, 1e-12 * max(1.0, abs(predicted)))
+        self.last_calibration = (realised, float(z))
+        if z < -cfg.tr_z:  # significantly worse than predicted: the model was trusted too far
+            self.radius = max(self.radius / cfg.tr_factor, cfg.tr_min_radius)
+        elif z > -1.0 and divergence >= 0.5 * self.radius:  # as good as predicted, at the boundary
+            self.radius = min(self.radius * cfg.tr_factor, cfg.tr_max_radius)
+
+    def restore(self, values: dict) -> None:
+        """Take back the trust-region state from the last recorded progress values (resume)."""
+        r = values.get("tr_radius")
+        if isinstance(r, (int, float)) and np.isfinite(r) and r > 0:
+            self.radius = float(r)
+        g = values.get("gp_region")
+        if isinstance(g, (int, float)) and np.isfinite(g) and g > 0:
+            self.region = float(g)
+            self._failures = int(values.get("gp_failures", 0) or 0)
+        if values.get("global_step") == 1.0:
+            try:
+                theta = np.array([float(values[f"theta_{n}"]) for n in self.policy.param_names])
+                self._last_global = (theta, float(values["gp_best_before"]))
+            except (KeyError, TypeError, ValueError):
+                pass
+            return
+        try:
+            theta = np.array([float(values[f"theta_{n}"]) for n in self.policy.param_names])
+            pred, div = float(values["u_hat"]), float(values["tr_divergence"])
+        except (KeyError, TypeError, ValueError):
+            return
+        if np.all(np.isfinite(theta)) and np.isfinite(pred) and np.isfinite(div):
+            self._last = (theta, pred, div)
+
+    # ------------------------------------------------------------------ proposals
+    def propose(self, memory: TrialMemory) -> Proposal:
+        self._calibrate(memory)
+        self._calibrate_region(memory)
+        self.search.radius = self.radius
+        result = self.search.search(memory)
+        self.last_result = result
+        est = self.search._estimator
+        start = est.evaluate(result.path[0])
+        gain = float(result.objective - result.start_u_hat)
+        d = result.diagnostics()
+        d.update({"lcb": float(result.objective), "tr_radius": self.radius, "lcb_gain": gain,
+                  "start_se": float(start.se[0])})
+        if self.last_calibration is not None:
+            d["realised_last"], d["tr_z"] = self.last_calibration
+        se0 = float(start.se[0])
+        glob = self._global_step(memory) if not gain >= self.config.explore_below * se0 and memory.n_trials >= 2 else None
+        if glob is not None and glob[2] >= self.config.explore_below * se0:
+            theta, pred, ei = glob
+            self._last_global = (np.array(theta), float(np.max(self.policy_means(memory)[1])))
+            e = est.evaluate(theta)
+            d.update({"global_step": 1.0, "predicted": pred, "gp_region": self.region, "gp_ei": ei,
+                      "gp_best_before": self._last_global[1], "gp_failures": float(self._failures), "u_hat": float(e.u_hat[0]), "ess": float(e.ess[0]),
+                      "tr_divergence": float("nan")})
+            self._last = None
+            return Proposal(theta, self.config.trials_per_iteration, d)
+        div = float(self.search.divergence(est, result.theta)[0]) if result.inner_iterations else 0.0
+        self._last = (np.array(result.theta), float(result.u_hat), div)
+        d.update({"global_step": 0.0, "predicted": float(result.u_hat), "tr_divergence": div})
+        return Proposal(result.theta, self.config.trials_per_iteration, d)
+
+    def recommend(self, memory: TrialMemory) -> Proposal:
+        """The final policy: the local search's answer (the best lower bound), never an exploratory step."""
+        self.search.radius = self.radius
+        result = self.search.search(memory)
+        d = result.diagnostics()
+        d.update({"lcb": float(result.objective), "tr_radius": self.radius, "global_step": 0.0,
+                  "predicted": float(result.u_hat)})
+        return Proposal(result.theta, self.config.trials_per_iteration, d)
+
+    def policy_means(self, memory: TrialMemory) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Every past policy's theta (J, n), mean return (J,) and its standard error (J,)."""
+        R = memory.returns(self.config.gamma)
+        idx = memory.arrays().policy_index
+        J = len(memory.policies)
+        n = np.bincount(idx, minlength=J).astype(float)
+        mean = np.bincount(idx, weights=R, minlength=J) / np.maximum(n, 1)
+        var = np.bincount(idx, weights=(R - mean[idx]) ** 2, minlength=J) / np.maximum(n - 1, 1)
+        pooled = float(np.sum(var * np.maximum(n - 1, 0)) / max(np.sum(np.maximum(n - 1, 0)), 1))
+        var = np.where(n > 1, var, pooled)
+        keep = n > 0
+        return memory.policy_thetas[keep], mean[keep], np.sqrt(var[keep] / n[keep])
+
+    def _calibrate_region(self, memory: TrialMemory) -> None:
+        """Resize the global step's region: grow after a step that beat the best mean, shrink after two that did not."""
+        if self._last_global is None:
+            return
+        theta, best_before = self._last_global
+        thetas, means, _ = self.policy_means(memory)
+        hit = np.flatnonzero(np.all(thetas == theta, axis=1))
+        if hit.size == 0:
+            return
+        self._last_global = None
+        cfg = self.config
+        if means[hit[0]] > best_before:
+            self.region, self._failures = min(2 * self.region, cfg.gp_region_max), 0
+        else:
+            self._failures += 1
+            if self._failures >= 2:
+                self.region, self._failures = max(self.region / 2, cfg.gp_region_min), 0
+
+    def _global_step(self, memory: TrialMemory) -> tuple[np.ndarray, float, float]:
+        """Largest expected improvement under a GP over the policies' mean returns, near the incumbent.
+
+        Returns the theta, the GP's predicted mean return there and its expected
+        improvement over the best mean so far (return units).
+        """
+        cfg = self.config
+        thetas, means, sems = self.policy_means(memory)
+        low, high = search_box(cfg.box_scale, memory.testbed, thetas[0])
+        low, high = np.minimum(low, thetas.min(axis=0)), np.maximum(high, thetas.max(axis=0))
+        rng = np.random.default_rng([self.seed, len(thetas)])
+        gp = PolicyGP(low, high).fit(thetas, means, sems, rng)
+        incumbent = thetas[int(np.argmax(gp.predict(thetas)[0]))]
+        half = 0.5 * self.region * (high - low)
+        theta = gp.maximise_ei(rng, box=(np.maximum(low, incumbent - half), np.minimum(high, incumbent + half)))
+        return theta, float(gp.predict(theta)[0][0]), float(gp.sd * gp.expected_improvement(theta[None])[0])
+
+
+__all__ = ["ISPSConfig", "TrustRegionISPSLearner", "PessimisticSearch"]

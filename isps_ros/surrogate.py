@@ -1,0 +1,129 @@
+"""A small Gaussian-process surrogate over policies and its expected improvement (numpy/scipy only).
+
+``isps`` uses it where the importance-sampled region is exhausted: the memory's policies
+are its inputs and their mean returns its targets, so it sees further than the
+likelihood ratios, which vanish away from the data (Wilson, Fern and Tadepalli, JMLR
+2014, use a kernel over policies in the same role).
+
+Model: inputs scaled to the unit box, targets standardised; a Matern-5/2 kernel with one
+length scale per parameter (ARD), a signal variance and a noise variance that is
+floored at each policy's own standard error of the mean (heteroscedastic: a policy
+with more trials is trusted more).  Hyperparameters maximise the log marginal
+likelihood (L-BFGS-B from the default and from random starts).  Expected improvement
+(Jones et al. 1998) is maximised over random points of the box, the best polished by
+L-BFGS-B.
+
+This module never imports rclpy.
+"""
+from __future__ import annotations
+
+import numpy as np
+from scipy import linalg, optimize
+from scipy.stats import norm
+
+_SQRT5 = np.sqrt(5.0)
+
+
+def search_box(box_scale: float, testbed: str | None, theta0: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The (low, high) corners of a global search box, each of shape (n,).
+
+    The testbed's Section-7 pool box (:data:`isps_ros.testbeds.pool.POOL_BOXES`) widened
+    ``box_scale`` times about its centre; for a testbed without a pool box,
+    ``theta0 +- box_scale * max(1, |theta0|)``.
+    """
+    theta0 = np.asarray(theta0, dtype=float)
+    from isps_ros.testbeds.pool import POOL_BOXES
+
+    if testbed in POOL_BOXES:
+        lo, hi = (np.array(b, dtype=float) for b in POOL_BOXES[testbed])
+        centre, half = (lo + hi) / 2, (hi - lo) / 2
+        return centre - box_scale * half, centre + box_scale * half
+    half = box_scale * np.maximum(1.0, np.abs(theta0))
+    return theta0 - half, theta0 + half
+
+
+def matern52(a: np.ndarray, b: np.ndarray, lengths: np.ndarray) -> np.ndarray:
+    """k(a, b) / signal variance for inputs of shapes (P, n) and (Q, n); shape (P, Q)."""
+    d = np.sqrt(np.maximum(np.sum(((a[:, None, :] - b[None, :, :]) / lengths) ** 2, axis=-1), 0.0))
+    return (1.0 + _SQRT5 * d + 5.0 / 3.0 * d * d) * np.exp(-_SQRT5 * d)
+
+
+class PolicyGP:
+    """GP regression of mean returns on theta within a box.
+
+    Parameters
+    ----------
+    low, high : ndarray, shape (n,)
+        The box.
+    """
+
+    def __init__(self, low: np.ndarray, high: np.ndarray):
+        self.low = np.asarray(low, dtype=float)
+        self.high = np.asarray(high, dtype=float)
+
+    def _unit(self, theta: np.ndarray) -> np.ndarray:
+        return (np.atleast_2d(theta) - self.low) / (self.high - self.low)
+
+    def fit(self, thetas: np.ndarray, means: np.ndarray, sems: np.ndarray, rng: np.random.Generator) -> "PolicyGP":
+        """Fit to policies ``thetas`` (J, n) with mean returns (J,) and their standard errors (J,)."""
+        X = self._unit(thetas)
+        y = np.asarray(means, dtype=float)
+        self.mu, self.sd = float(np.mean(y)), float(np.std(y)) or 1.0
+        z = (y - self.mu) / self.sd
+        floor = (np.asarray(sems, dtype=float) / self.sd) ** 2
+        n = X.shape[1]
+
+        def nll(p):
+            lengths, signal, noise = np.exp(p[:n]), np.exp(p[n]), np.exp(p[n + 1])
+            K = signal * matern52(X, X, lengths) + np.diag(noise + floor + 1e-8)
+            try:
+                c = linalg.cho_factor(K, lower=True)
+            except linalg.LinAlgError:
+                return 1e25
+            alpha = linalg.cho_solve(c, z)
+            return 0.5 * z @ alpha + np.sum(np.log(np.diag(c[0])))
+
+        bounds = [(np.log(1e-2), np.log(1e1))] * n + [(np.log(1e-2), np.log(1e2)), (np.log(1e-6), np.log(1.0))]
+        starts = [np.r_[np.full(n, np.log(0.3)), 0.0, np.log(0.05)]]
+        starts += [np.array([rng.uniform(lo, hi) for lo, hi in bounds]) for _ in range(2)]
+        best = min((optimize.minimize(nll, s, method="L-BFGS-B", bounds=bounds) for s in starts),
+                   key=lambda r: r.fun)
+        p = best.x
+        self.lengths, self.signal, self.noise = np.exp(p[:n]), float(np.exp(p[n])), float(np.exp(p[n + 1]))
+        self.X = X
+        K = self.signal * matern52(X, X, self.lengths) + np.diag(self.noise + floor + 1e-8)
+        self._chol = linalg.cho_factor(K, lower=True)
+        self._alpha = linalg.cho_solve(self._chol, z)
+        self.best = float(np.max(z))
+        return self
+
+    def predict(self, theta: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Posterior mean and standard deviation of the (noise-free) mean return, shapes (K,)."""
+        Xs = self._unit(theta)
+        ks = self.signal * matern52(Xs, self.X, self.lengths)
+        mean = ks @ self._alpha
+        v = linalg.cho_solve(self._chol, ks.T)
+        var = np.maximum(self.signal - np.sum(ks * v.T, axis=1), 1e-12)
+        return self.mu + self.sd * mean, self.sd * np.sqrt(var)
+
+    def expected_improvement(self, theta: np.ndarray, xi: float = 0.01) -> np.ndarray:
+        """Expected improvement over the best observed mean return (minus ``xi`` in standardised units), shape (K,)."""
+        m, s = self.predict(theta)
+        m, s = (m - self.mu) / self.sd, s / self.sd
+        imp = m - self.best - xi
+        zz = imp / s
+        return imp * norm.cdf(zz) + s * norm.pdf(zz)
+
+    def maximise_ei(self, rng: np.random.Generator, n_random: int = 2000, n_polish: int = 3, xi: float = 0.01,
+                    box: tuple[np.ndarray, np.ndarray] | None = None) -> np.ndarray:
+        """The theta of largest EI in ``box`` (default: the model's box), shape (n,)."""
+        low, high = box if box is not None else (self.low, self.high)
+        cands = low + (high - low) * rng.random((n_random, low.size))
+        ei = self.expected_improvement(cands, xi)
+        best_x, best_v = cands[int(np.argmax(ei))], float(np.max(ei))
+        for x0 in cands[np.argsort(-ei)[:n_polish]]:
+            r = optimize.minimize(lambda x: -float(self.expected_improvement(x[None], xi)[0]), x0,
+                                  method="L-BFGS-B", bounds=list(zip(low, high)))
+            if -r.fun > best_v:
+                best_x, best_v = r.x, -float(r.fun)
+        return np.clip(best_x, low, high)

@@ -1,0 +1,217 @@
+"""The product's learner ``isps`` and the ``bo`` comparator (issue 11), on tiny problems with known answers.
+
+* the lower confidence bound's standard error against brute force and its invariances;
+* the KL trust region: D(theta) is the Monte-Carlo KL of the policy class, and the radius
+  shrinks after an over-optimistic prediction and grows after a kept one;
+* the GP surrogate recovers a known function and its EI maximum lies near the optimum;
+* isps improves LQR under a fixed seed, never ends below its start there, records
+  its calibration and takes its trust-region state back on resume;
+* bo is a deterministic function of the memory and improves LQR.
+"""
+import dataclasses
+
+import numpy as np
+import pytest
+
+from isps_ros.estimators import EstimatorConfig, ReturnEstimator
+from isps_ros.learners import make_config, make_learner
+from isps_ros.learners.isps import PessimisticSearch, TrustRegionISPSLearner
+from isps_ros.runner import run_in_process
+from isps_ros.session import calibration
+from isps_ros.surrogate import PolicyGP, search_box
+from isps_ros.testbeds import make
+from isps_ros.testbeds.lqr import lqr_expected_return, lqr_theta
+from isps_ros.trial import TrialMemory
+from toy import POLICY, memory_from
+
+TB = make("lqr")
+THETA0 = lqr_theta(-0.1, 0.5)
+
+
+def _lqr_memory(thetas, n=10, seed=0):
+    rng = np.random.default_rng(seed)
+    mem = TrialMemory("lqr", 2)
+    for k, th in enumerate(thetas):
+        ro = TB.rollout(np.asarray(th, float), n, rng)
+        mem.extend(ro.to_trials(np.asarray(th, float), "lqr", f"p{k}", [f"p{k}/{i}" for i in range(n)]))
+    return mem
+
+
+# -- the standard error of the lower confidence bound -------------------------------------------
+
+
+def test_standard_error_is_the_delta_method_one_when_it_dominates():
+    mem = memory_from([(0.0, 0.0), (1.0, -0.5)], 30, np.random.default_rng(1))
+    est = ReturnEstimator(POLICY, mem, EstimatorConfig(estimate="trajectory", baseline_depth=0))
+    theta = np.array([0.5, -0.2])
+    e = est.evaluate(theta)
+    log_w = est.log_weights(theta)
+    w = np.exp(log_w - log_w.max())
+    w = w / w.mean()
+    R = mem.returns()
+    N = R.size
+    delta = np.sqrt(np.sum(w**2 * (R - np.mean(w * R)) ** 2)) / N
+    idx = mem.arrays().policy_index
+    d2 = np.zeros(N)
+    for j in np.unique(idx):
+        r = R[idx == j]
+        d2[idx == j] = r.size / (r.size - 1) * (r - r.mean()) ** 2
+    noise = np.sqrt(np.mean(w * d2) / (w.sum() ** 2 / np.sum(w**2)))
+    assert e.se[0] == pytest.approx(max(delta, noise), rel=1e-10)
+
+
+def test_standard_error_covers_the_spread_of_the_estimate_over_seeds():
+    # the spread of U_hat over independent memories is about the standard error it reports
+    theta = np.array([0.5, -0.2])
+    cfg = EstimatorConfig(estimate="trajectory", baseline_depth=0)
+    us, ses = [], []
+    for s in range(80):
+        mem = memory_from([(0.0, 0.0), (1.0, -0.5)], 30, np.random.default_rng(s))
+        e = ReturnEstimator(POLICY, mem, cfg).evaluate(theta)
+        us.append(e.u_hat[0])
+        ses.append(e.se[0])
+    ratio = np.std(us) / np.mean(ses)
+    assert 0.6 < ratio < 1.5, ratio
+
+
+def test_standard_error_moves_with_the_rewards_scale_not_their_shift():
+    mem = _lqr_memory([THETA0, THETA0 + 0.3])
+    shifted, scaled = TrialMemory("lqr", 2), TrialMemory("lqr", 2)
+    for t in mem.trials:
+        shifted.add(dataclasses.replace(t, rewards=np.asarray(t.rewards) + 5.0))
+        scaled.add(dataclasses.replace(t, rewards=3.0 * np.asarray(t.rewards)))
+    theta = THETA0 + 0.1
+    se = [ReturnEstimator(TB.policy, m).evaluate(theta).se[0] for m in (mem, shifted, scaled)]
+    assert se[1] == pytest.approx(se[0], rel=1e-9)
+    assert se[2] == pytest.approx(3 * se[0], rel=1e-9)
+
+
+# -- the trust region ----------------------------------------------------------------------------
+
+
+def test_divergence_is_the_monte_carlo_kl_of_the_gaussian_policy():
+    # bandit policy N(k, sigma^2), T steps: KL(P_start || P_theta) = T * KL of one step
+    T, n = 3, 4000
+    start = np.array([0.2, np.log(0.5)])
+    mem = memory_from([start], n, np.random.default_rng(0), T=T)
+    search = PessimisticSearch(POLICY, make_config("isps"))
+    est = search.estimator(mem)
+    search._centre = (np.arange(n), est.log_weights(start))
+    theta = np.array([0.5, np.log(0.7)])
+    s0, s1 = 0.5, 0.7
+    kl = T * (np.log(s1 / s0) + (s0**2 + (0.2 - 0.5) ** 2) / (2 * s1**2) - 0.5)
+    assert search.divergence(est, theta)[0] == pytest.approx(kl, rel=0.05)
+
+
+def _learner_with_prediction(predicted, divergence):
+    learner = TrustRegionISPSLearner(TB.policy, make_config("isps"), np.random.default_rng(0))
+    learner._last = (np.array(THETA0, float), predicted, divergence)
+    return learner
+
+
+def test_radius_shrinks_after_an_over_optimistic_prediction_and_grows_after_a_kept_one():
+    mem = _lqr_memory([THETA0])
+    realised = float(np.mean(mem.returns()))
+    se = float(np.std(mem.returns(), ddof=1) / np.sqrt(mem.n_trials))
+    r0 = make_config("isps").tr_radius
+    bad = _learner_with_prediction(realised + 5 * se, divergence=r0)
+    bad._calibrate(mem)
+    assert bad.radius == pytest.approx(r0 / 2)
+    assert bad.last_calibration[1] == pytest.approx(-5.0)
+    kept = _learner_with_prediction(realised, divergence=r0)
+    kept._calibrate(mem)
+    assert kept.radius == pytest.approx(2 * r0)
+    inside = _learner_with_prediction(realised, divergence=0.1 * r0)  # not on the boundary: unchanged
+    inside._calibrate(mem)
+    assert inside.radius == pytest.approx(r0)
+
+
+# -- the GP surrogate ----------------------------------------------------------------------------
+
+
+def test_policy_gp_recovers_a_quadratic_and_its_ei_maximum_is_near_the_optimum():
+    rng = np.random.default_rng(0)
+    low, high = np.array([-2.0, -2.0]), np.array([2.0, 2.0])
+    X = rng.uniform(low, high, size=(25, 2))
+    f = lambda x: -np.sum((x - np.array([0.7, -0.4])) ** 2, axis=-1)  # noqa: E731
+    gp = PolicyGP(low, high).fit(X, f(X), np.full(25, 1e-3), rng)
+    test = rng.uniform(low, high, size=(50, 2))
+    mean, sd = gp.predict(test)
+    assert np.max(np.abs(mean - f(test))) < 0.03 * np.ptp(f(test))  # 3% of the range of f
+    assert np.all(sd > 0)
+    x = gp.maximise_ei(rng)
+    assert np.linalg.norm(x - np.array([0.7, -0.4])) < 0.3
+
+
+def test_search_box_is_the_pool_box_widened_about_its_centre():
+    low, high = search_box(2.0, "cartpole", np.zeros(5))
+    np.testing.assert_allclose(low, [-10, -10, -100, -20, -0.85])
+    np.testing.assert_allclose(high, [10, 10, 100, 20, 2.95])
+    low, high = search_box(2.0, "no-such-testbed", np.array([0.5, -3.0]))
+    np.testing.assert_allclose(low, [-1.5, -9.0])
+    np.testing.assert_allclose(high, [2.5, 3.0])
+
+
+# -- isps end to end -----------------------------------------------------------------------------
+
+
+def test_isps_improves_lqr_and_records_its_calibration():
+    reports = run_in_process("lqr", "isps", theta0=THETA0, iterations=20, seed=0, sim_seed=3, per_trial=False)
+    u0 = lqr_expected_return(THETA0)
+    u = lqr_expected_return(reports[-1].next_theta)
+    u_opt = TB.optimal_return()
+    assert (u - u0) / (u_opt - u0) > 0.97, (u0, u, u_opt)
+    assert np.isnan(reports[0].predicted)  # the initial policy was not predicted
+    assert all(np.isfinite(r.predicted) for r in reports[1:])
+    cal = calibration([r.predicted for r in reports], [r.mean_return for r in reports])
+    assert cal["n"] == 19 and np.isfinite(cal["optimism"])
+
+
+@pytest.mark.parametrize("p", [0, 2])
+def test_isps_does_not_end_below_its_start_on_cartpole(p):
+    reports = run_in_process("cartpole", "isps", initial_policy=p, iterations=15, seed=0, sim_seed=p,
+                             per_trial=False)
+    first, last = reports[0], reports[-5:]
+    se = np.std([t.discounted_return() for t in first.trials], ddof=1) / np.sqrt(len(first.trials))
+    assert np.mean([r.mean_return for r in last]) > first.mean_return - 2 * se
+
+
+def test_isps_takes_its_trust_region_back_on_resume():
+    sessions = []
+    run_in_process("lqr", "isps", theta0=THETA0, iterations=6, seed=0, sim_seed=1, per_trial=False,
+                   session_out=sessions)
+    s = sessions[0]
+    report = s.history[-2]  # as if killed during the last iteration: its progress is the last one recorded
+    values = s.progress_values(report)
+    fresh = make_learner("isps", TB.policy, np.random.default_rng(0))
+    fresh.restore(values)
+    assert fresh.radius == pytest.approx(values["tr_radius"])
+    if values.get("global_step") == 1.0:
+        assert fresh._last_global is not None
+    else:
+        np.testing.assert_allclose(fresh._last[0], report.next_theta)
+        assert fresh._last[1] == pytest.approx(report.next_diagnostics["u_hat"])
+
+
+def test_isps_final_policy_is_never_an_exploratory_step():
+    sessions = []
+    run_in_process("cartpole", "isps", initial_policy=0, iterations=8, seed=0, sim_seed=0, per_trial=False,
+                   session_out=sessions)
+    final = sessions[0].final_result()
+    assert final["diagnostics"]["global_step"] == 0.0
+    assert final["calibration"]["n"] == 7
+
+
+# -- bo ------------------------------------------------------------------------------------------
+
+
+def test_bo_is_a_function_of_the_memory_and_improves_lqr():
+    mem = _lqr_memory([THETA0, lqr_theta(-0.5, 0.3), lqr_theta(-0.3, 0.8)])
+    a = make_learner("bo", TB.policy, np.random.default_rng(4)).propose(mem)
+    b = make_learner("bo", TB.policy, np.random.default_rng(4)).propose(mem)
+    np.testing.assert_array_equal(a.theta, b.theta)
+    low, high = search_box(2.0, "lqr", THETA0)
+    assert np.all(a.theta >= low) and np.all(a.theta <= high)
+    reports = run_in_process("lqr", "bo", theta0=THETA0, iterations=15, seed=0, sim_seed=3, per_trial=False)
+    best = max(lqr_expected_return(r.theta) for r in reports)
+    assert best > lqr_expected_return(THETA0) + 0.5 * (TB.optimal_return() - lqr_expected_return(THETA0))
