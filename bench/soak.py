@@ -80,7 +80,7 @@ def main(argv=None) -> int:
         name = f"sim{k}"
         logs[name] = open(out / f"{name}.log", "w")
         sims[name] = launch.start("lqr_sim", {"name": name, "seed": k, "episode_delay": args.episode_delay},
-                                  env=env, node_name=name, stdout=logs[name], stderr=subprocess.STDOUT)
+                                  env=env, node_name=name, debug_log=True, stdout=logs[name], stderr=subprocess.STDOUT)
     time.sleep(1.0)
     llog_path = out / "learner.log"
     llog = open(llog_path, "w")
@@ -88,7 +88,7 @@ def main(argv=None) -> int:
     learner = launch.start("learner", {"testbed": "lqr", "algorithm": args.algorithm, "iterations": args.iterations,
                                        "trials_per_iteration": args.trials_per_iteration, "seed": 0,
                                        "bag": str(bag), "request_timeout": 10.0, "drain_timeout": 1.0},
-                           env=env, stdout=llog, stderr=subprocess.STDOUT)
+                           env=env, debug_log=True, stdout=llog, stderr=subprocess.STDOUT)
     samples = []  # (seconds, VmRSS KiB, trials accepted so far)
     try:
         while learner.poll() is None and time.monotonic() - t0 < args.timeout:

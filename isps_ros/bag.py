@@ -212,6 +212,9 @@ class BagWriter:
         Replace an existing file (default: refuse, a recording is precious).
     topics : sequence of str
         Topics to register (default: all four protocol topics).
+    testbed_options : dict or None
+        The ``gym_*`` options of a gym testbed, recorded (JSON) in the ``isps`` metadata
+        record so that offline learning and replay rebuild the same policy class.
 
     Examples
     --------
@@ -221,7 +224,7 @@ class BagWriter:
     """
 
     def __init__(self, path, testbed: str, *, sync: bool = True, overwrite: bool = False,
-                 topics=tuple(wire.TOPIC_TYPES)):
+                 topics=tuple(wire.TOPIC_TYPES), testbed_options: dict | None = None):
         self.path = Path(path)
         self.testbed = testbed
         self.sync = sync
@@ -231,8 +234,10 @@ class BagWriter:
             use_chunking=True, enable_crcs=True,
         )
         self._writer.start(profile="ros2", library=f"isps_ros {__version__} (python mcap)")
-        self._writer.add_metadata("isps", {"format": BAG_FORMAT, "testbed": testbed,
-                                           "created_ns": str(time.time_ns())})
+        meta = {"format": BAG_FORMAT, "testbed": testbed, "created_ns": str(time.time_ns())}
+        if testbed_options:
+            meta["testbed_options"] = json.dumps(testbed_options, sort_keys=True)
+        self._writer.add_metadata("isps", meta)
         self._channels: dict[str, int] = {}
         self._counts: dict[str, int] = {}
         self._schemas: dict[str, int] = {}
@@ -528,6 +533,8 @@ class BagContents:
         Recorded messages that could not be decoded (one line each).
     message : str
         One line saying what was read.
+    testbed_options : dict
+        The ``gym_*`` options recorded by :class:`BagWriter` (empty when none were).
     """
 
     path: Path
@@ -542,6 +549,7 @@ class BagContents:
     errors: list[str]
     message: str
     corrupt: bool = False
+    testbed_options: dict = field(default_factory=dict)
 
 
 def read_bag(path) -> BagContents:
@@ -576,6 +584,11 @@ def read_bag(path) -> BagContents:
     testbed = scan.metadata.get("isps", {}).get("testbed")
     if testbed is None and trials:
         testbed = trials[0].testbed
+    try:
+        options = json.loads(scan.metadata.get("isps", {}).get("testbed_options", "{}"))
+    except ValueError:
+        options = {}
+        errors.append("isps metadata: testbed_options is not JSON; ignored")
     if scan.complete:
         msg = f"{Path(path).name}: complete bag, {len(trials)} trials, {len(policies)} policies"
     elif scan.corrupt:
@@ -589,7 +602,7 @@ def read_bag(path) -> BagContents:
     if errors:
         msg += f"; {len(errors)} undecodable messages skipped"
     return BagContents(Path(path), trials, policies, progress, refused, testbed, scan.complete,
-                       len(trials), duplicates, errors, msg, scan.corrupt)
+                       len(trials), duplicates, errors, msg, scan.corrupt, options if isinstance(options, dict) else {})
 
 
 def read_trials(path) -> BagContents:

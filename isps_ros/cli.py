@@ -21,10 +21,10 @@ from typing import Callable
 
 import numpy as np
 
-from isps_ros.testbeds import TESTBEDS, make
+from isps_ros.testbeds import TESTBEDS, check_name, make, testbed_options
 
 
-def evaluate(testbed: str, theta: np.ndarray, trials: int, seed: int) -> dict:
+def evaluate(testbed: str, theta: np.ndarray, trials: int, seed: int, options: dict | None = None) -> dict:
     """Mean return and its standard error of ``trials`` seeded trials at ``theta``.
 
     Returns
@@ -33,7 +33,7 @@ def evaluate(testbed: str, theta: np.ndarray, trials: int, seed: int) -> dict:
         ``{"mean_return": float, "stderr": float or None, "trials": int}``; the
         standard error is ``std(ddof=1) / sqrt(trials)``, None for a single trial.
     """
-    tb = make(testbed)
+    tb = make(testbed, **(options or {}))
     R = tb.rollout(np.asarray(theta, dtype=float), trials, np.random.default_rng(seed)).returns
     stderr = float(R.std(ddof=1) / math.sqrt(trials)) if trials > 1 else None
     return {"mean_return": float(R.mean()), "stderr": stderr, "trials": int(trials)}
@@ -46,8 +46,40 @@ def _positive_int(text: str) -> int:
     return value
 
 
+def _testbed_name(text: str) -> str:
+    try:
+        return check_name(text)
+    except ValueError as exc:
+        raise argparse.ArgumentTypeError(str(exc)) from None
+
+
+def add_gym_flags(p: argparse.ArgumentParser) -> None:
+    """``--gym-horizon``, ``--gym-policy``, ... : the GymOptions fields (for gym:<id> testbeds)."""
+    from isps_ros.run_config import options_of
+    from isps_ros.testbeds.gym import GymOptions
+
+    g = p.add_argument_group("gym testbed options", "for --testbed gym:<Gymnasium id> (isps_ros/testbeds/gym.py)")
+    for opt in options_of(GymOptions):
+        flag = f"--{opt.name.replace('_', '-')}"
+        if opt.kind is list:
+            g.add_argument(flag, dest=opt.name, type=float, nargs="+", default=[], metavar="F",
+                           help=opt.doc.replace("%", "%%"))
+        else:
+            g.add_argument(flag, dest=opt.name, type=opt.kind, default=opt.default,
+                           metavar=opt.kind.__name__.upper(), help=opt.doc.replace("%", "%%"))
+
+
+def gym_options(args: argparse.Namespace, testbed: str) -> dict:
+    """The gym_* flags as ``make`` keyword arguments (ValueError if set for a paper testbed)."""
+    return testbed_options(testbed, vars(args))
+
+
 def _run_evaluate(args: argparse.Namespace, parser: argparse.ArgumentParser) -> int:
-    tb = make(args.testbed)
+    try:
+        options = gym_options(args, args.testbed)
+        tb = make(args.testbed, **options)
+    except ValueError as exc:
+        parser.error(str(exc))
     names = tb.policy.param_names
     if len(args.theta) != len(names):
         parser.error(
@@ -55,7 +87,7 @@ def _run_evaluate(args: argparse.Namespace, parser: argparse.ArgumentParser) -> 
         )
     if not all(math.isfinite(v) for v in args.theta):
         parser.error("--theta values must be finite")
-    result = evaluate(args.testbed, np.array(args.theta), args.trials, args.seed)
+    result = evaluate(args.testbed, np.array(args.theta), args.trials, args.seed, options)
     if args.json:
         print(json.dumps(result))
     else:
@@ -73,14 +105,16 @@ def add_evaluate_parser(subparsers) -> argparse.ArgumentParser:
         description="Run seeded trials of the policy theta (in the paper's parameterisation) "
         "on a testbed; print the mean return and its standard error.",
     )
-    p.add_argument("--testbed", required=True, choices=TESTBEDS, help="testbed of the paper's appendix")
+    p.add_argument("--testbed", required=True, type=_testbed_name, metavar="TESTBED",
+                   help=f"{', '.join(TESTBEDS)} or gym:<Gymnasium id>")
     p.add_argument("--theta", required=True, nargs="+", type=float, metavar="T",
                    help="policy parameters: lqr K1 K2; cartpole K1..K4 sigma; "
-                   "mountain_car K1 K2 sigma; acrobot K1..K8 sigma")
+                   "mountain_car K1 K2 sigma; acrobot K1..K8 sigma; gym: see docs/testbeds.md")
     p.add_argument("--trials", type=_positive_int, default=10, help="number of trials (default 10)")
     p.add_argument("--seed", type=int, default=0, help="seed of the random generator (default 0)")
     p.add_argument("--json", action="store_true",
                    help='print {"mean_return": ..., "stderr": ..., "trials": N} only')
+    add_gym_flags(p)
     p.set_defaults(func=_run_evaluate, subparser=p)
     return p
 
@@ -126,8 +160,12 @@ def config_overrides(args: argparse.Namespace) -> dict:
     return {k[4:]: v for k, v in vars(args).items() if k.startswith("cfg_")}
 
 
-def offline(bags: list[str], algorithm: str = "ours", seed: int = 0, **overrides) -> dict:
+def offline(bags: list[str], algorithm: str = "ours", seed: int = 0, testbed_options: dict | None = None,
+            **overrides) -> dict:
     """Learn from recorded bags alone: the learner's proposal from their trials.
+
+    ``testbed_options`` (the ``gym_*`` options of a gym testbed) default to those the
+    first bag recorded.
 
     Returns
     -------
@@ -155,7 +193,9 @@ def offline(bags: list[str], algorithm: str = "ours", seed: int = 0, **overrides
     if not any(c.trials for c in contents):
         raise ValueError("the bags hold no trials")
     config = make_config(algorithm, **overrides)
-    session = LearnerSession(RunConfig(testbed=testbed, algorithm=algorithm, iterations=1, seed=seed), config)
+    options = testbed_options or contents[0].testbed_options
+    session = LearnerSession(RunConfig(testbed=testbed, algorithm=algorithm, iterations=1, seed=seed, **options),
+                             config)
     lines = session.restore(contents)
     prop = session.learner.propose(session.memory)
     d = prop.diagnostics
@@ -177,7 +217,8 @@ def _run_offline(args: argparse.Namespace, parser: argparse.ArgumentParser) -> i
     from isps_ros import bag as bagmod
 
     try:
-        result = offline(args.bag, args.algorithm, args.seed, **config_overrides(args))
+        given = {k: v for k, v in vars(args).items() if k.startswith("gym_") and v not in ([], "", 0)}
+        result = offline(args.bag, args.algorithm, args.seed, given, **config_overrides(args))
     except (ValueError, bagmod.BagError, FileNotFoundError) as exc:
         print(f"isps offline: error: {exc}", file=sys.stderr)
         return 2
@@ -210,6 +251,7 @@ def add_offline_parser(subparsers) -> argparse.ArgumentParser:
     p.add_argument("--seed", type=int, default=0, help="learner seed (default 0; the search learners ignore it)")
     p.add_argument("--json", action="store_true", help="print the result as one JSON object")
     add_config_flags(p)
+    add_gym_flags(p)
     p.set_defaults(func=_run_offline, subparser=p)
     return p
 
@@ -244,7 +286,8 @@ def _run_experiment(args: argparse.Namespace, parser: argparse.ArgumentParser) -
         parser.error("--initial-policy must index the 10-policy pool (0..9)")
     try:
         rows, meta = ex.run_experiment(args.testbed, args.algorithm, args.initial_policy, args.seed,
-                                       args.iterations, args.trials_per_iteration, config_overrides(args))
+                                       args.iterations, args.trials_per_iteration, config_overrides(args),
+                                       gym_options(args, args.testbed))
     except ValueError as exc:
         print(f"isps experiment: error: {exc}", file=sys.stderr)
         return 2
@@ -269,12 +312,14 @@ def add_experiment_parser(subparsers) -> argparse.ArgumentParser:
         "mean_return, theta_i, u_hat/ess for the search learners, true_return on LQR; a # line with "
         "the seeds and config) and FILE's .json sidecar.",
     )
-    p.add_argument("--testbed", required=True, choices=TESTBEDS, help="testbed of the paper's appendix")
+    p.add_argument("--testbed", required=True, type=_testbed_name, metavar="TESTBED",
+                   help=f"{', '.join(TESTBEDS)} or gym:<Gymnasium id>")
     p.add_argument("--algorithm", required=True, choices=list(ALGORITHMS), help="registered learner")
     p.add_argument("--initial-policy", type=int, default=0, metavar="K", help="index into the pool, 0..9 (default 0)")
     p.add_argument("--csv", default="", metavar="FILE",
                    help="output CSV (default runs/<testbed>__<algorithm>__p<K>__s<seed>.csv)")
     _experiment_common(p)
+    add_gym_flags(p)
     p.set_defaults(func=_run_experiment, subparser=p)
     return p
 
@@ -298,9 +343,25 @@ def _run_reproduce(args: argparse.Namespace, parser: argparse.ArgumentParser) ->
         parser.error(f"unknown algorithm(s) {bad}; choose from {', '.join(ALGORITHMS)}")
     if any(not 0 <= k < 10 for k in kw.get("initial_policies", [])):
         parser.error("--initial-policy values must index the 10-policy pool (0..9)")
+    try:
+        import matplotlib  # noqa: F401 - the figures need it; say so before hours of runs
+    except ImportError:
+        print("isps reproduce: error: the figures need matplotlib, which is not installed "
+              "(pip install matplotlib, or pip install 'isps_ros[experiments]')", file=sys.stderr)
+        return 2
     out = args.out or ("runs/quick" if args.quick else "runs/reproduce")
+    from isps_ros.testbeds import GYM_OPTIONS, is_gym_name
+
+    options = {k: getattr(args, k) for k in GYM_OPTIONS}  # applied to the grid's gym:<id> testbeds only
+    if not any(is_gym_name(tb) for tb in kw.get("testbeds", TESTBEDS)):
+        try:
+            testbed_options("lqr", options)
+        except ValueError as exc:
+            parser.error(f"{exc} (give a gym:<id> testbed in --testbed)")
+        options = {}
     cfg = ex.ExperimentConfig(**kw, trials_per_iteration=args.trials_per_iteration, seed=args.seed,
-                              workers=args.workers, out=out, overrides=config_overrides(args))
+                              workers=args.workers, out=out, overrides=config_overrides(args),
+                              testbed_options=options)
     t0 = time.perf_counter()
     info = ex.reproduce(cfg, figures=args.figures or None)
     print(f"reproduce: {len(info['ran'])} runs ran, {len(info['skipped'])} skipped (complete); "
@@ -321,7 +382,8 @@ def add_reproduce_parser(subparsers) -> argparse.ArgumentParser:
     )
     p.add_argument("--quick", action="store_true",
                    help="smoke grid: lqr+cartpole, ours/ps/gp, policies 0-1, 10 iterations (out runs/quick)")
-    p.add_argument("--testbed", dest="testbeds", nargs="+", choices=TESTBEDS, help="testbeds (default all four)")
+    p.add_argument("--testbed", dest="testbeds", nargs="+", type=_testbed_name, metavar="TESTBED",
+                   help=f"testbeds (default the paper's four: {', '.join(TESTBEDS)}); gym:<Gymnasium id> too")
     p.add_argument("--algorithm", dest="algorithms", nargs="+", metavar="A", help="algorithms (default all 14)")
     p.add_argument("--initial-policy", nargs="+", metavar="K", help="pool indices, e.g. 0-9 or 0 3 5 (default 0-9)")
     p.add_argument("--iterations", type=_positive_int, default=None, help="iterations per run (default 50)")
@@ -331,6 +393,7 @@ def add_reproduce_parser(subparsers) -> argparse.ArgumentParser:
     p.add_argument("--out", default="", help="directory of the run CSVs and results.md (default runs/reproduce)")
     p.add_argument("--figures", default="", help="directory of the PNGs and summary.csv (default: OUT)")
     add_config_flags(p, exclude=("trials_per_iteration",))
+    add_gym_flags(p)
     p.set_defaults(func=_run_reproduce, subparser=p)
     return p
 

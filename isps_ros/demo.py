@@ -1,7 +1,7 @@
 """The main job (``scripts/demo``): a short cartpole run over ROS 2, its bag and learning curve.
 
-Starts a cartpole simulator and the learner as two processes on a private
-ROS_DOMAIN_ID with localhost discovery, shows the learner's per-iteration lines,
+Starts a cartpole simulator and the learner as two processes with localhost
+discovery on the user's ROS_DOMAIN_ID (a private one when it is not set), shows the learner's per-iteration lines,
 waits for it to finish (exit 0), stops the simulator, and writes into
 ``runs/demo-<timestamp>/``:
 
@@ -56,6 +56,20 @@ def plot_learning_curve(bag_path, png_path, title: str = "") -> Path:
     return Path(png_path)
 
 
+def demo_domain(environ, pid: int) -> tuple[int, str]:
+    """The demo's ROS_DOMAIN_ID and where it came from.
+
+    ``ISPS_DEMO_DOMAIN_ID`` (the tests), else the user's ``ROS_DOMAIN_ID`` (so that
+    ``ros2 topic echo /isps/progress`` in another shell sees the run), else a private
+    one from the process id (1..100), so that two demos do not talk to each other.
+    """
+    for key, whose in (("ISPS_DEMO_DOMAIN_ID", "ISPS_DEMO_DOMAIN_ID"), ("ROS_DOMAIN_ID", "yours")):
+        text = environ.get(key, "").strip()
+        if text:
+            return int(text), whose
+    return 1 + pid % 100, "private: ROS_DOMAIN_ID is not set"
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(prog="scripts/demo", description=__doc__.splitlines()[0])
     ap.add_argument("--testbed", default="cartpole")
@@ -71,11 +85,11 @@ def main(argv=None) -> int:
     out = Path(a.out or Path("runs") / f"demo-{time.strftime('%Y%m%d-%H%M%S')}").resolve()
     out.mkdir(parents=True, exist_ok=True)
     bag = out / "run.mcap"
-    domain = int(os.environ.get("ISPS_DEMO_DOMAIN_ID", str(1 + os.getpid() % 100)))
+    domain, whose = demo_domain(os.environ, os.getpid())
     env = launch.ros_env(domain)
     print(f"demo: {a.testbed}, {a.iterations} iterations x {a.trials} trials, learner 'ours' seed {a.seed}, "
           f"initial policy {a.initial_policy} of the pool; "
-          f"ROS_DOMAIN_ID {domain}; output {out}", flush=True)
+          f"ROS_DOMAIN_ID {domain} ({whose}); output {out}", flush=True)
     t0 = time.monotonic()
     with open(out / "sim.log", "w") as sim_log:
         sim = launch.start(f"{a.testbed}_sim", {"seed": a.seed + 1}, env=env, stdout=sim_log, stderr=sim_log)

@@ -52,10 +52,13 @@ class EpisodeSource:
         (so its trial ids, whose k restart at 0, cannot collide with those its
         previous life sent) and its generator is ``default_rng([seed, incarnation])``
         (so it does not replay the same random numbers).
+    testbed_options : dict or None
+        Keyword arguments of ``testbeds.make`` (the ``gym_*`` options of a gym testbed).
     """
 
-    def __init__(self, testbed: str, name: str, seed: int, incarnation: int = 0):
-        self.testbed = make_testbed(testbed)
+    def __init__(self, testbed: str, name: str, seed: int, incarnation: int = 0,
+                 testbed_options: dict | None = None):
+        self.testbed = make_testbed(testbed, **(testbed_options or {}))
         self.incarnation = int(incarnation)
         if self.incarnation < 0:
             raise ValueError(f"incarnation must be >= 0, got {incarnation}")

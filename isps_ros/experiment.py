@@ -75,6 +75,8 @@ class ExperimentConfig:
     out: str = "runs/reproduce"
     #: learner config overrides applied to every algorithm whose config has the field
     overrides: dict = field(default_factory=dict)
+    #: gym_* options (isps_ros.testbeds.gym.GymOptions) applied to the grid's gym:<id> testbeds
+    testbed_options: dict = field(default_factory=dict)
 
 
 # --------------------------------------------------------------------------- one run
@@ -104,9 +106,21 @@ def is_search(algorithm: str) -> bool:
     return spec_for(algorithm).learner is ISPSLearner
 
 
-def columns_of(testbed: str, algorithm: str) -> list[str]:
+def _options_for(testbed: str, testbed_options: dict | None) -> dict:
+    """The gym_* options that apply to ``testbed`` (none for the paper's testbeds)."""
+    from isps_ros.testbeds import is_gym_name
+
+    return dict(testbed_options or {}) if is_gym_name(testbed) else {}
+
+
+def testbed_order(testbed: str) -> tuple:
+    """Sort key: the paper's testbeds in the paper's order, then gym:<id> testbeds by name."""
+    return (TESTBEDS.index(testbed), "") if testbed in TESTBEDS else (len(TESTBEDS), testbed)
+
+
+def columns_of(testbed: str, algorithm: str, testbed_options: dict | None = None) -> list[str]:
     """The CSV columns of a run."""
-    n = len(make(testbed).policy.param_names)
+    n = len(make(testbed, **_options_for(testbed, testbed_options)).policy.param_names)
     cols = list(BASE_COLUMNS) + [f"theta_{i}" for i in range(n)]
     if is_search(algorithm):
         cols += list(SEARCH_COLUMNS)
@@ -160,36 +174,43 @@ def rows_from_reports(testbed: str, algorithm: str, reports: Sequence) -> list[d
 
 
 @functools.lru_cache(maxsize=None)
-def _pool(testbed: str) -> tuple:
+def _pool(testbed: str, options_json: str = "{}") -> tuple:
     from isps_ros.testbeds.pool import initial_policy_pool
 
-    return tuple(tuple(float(v) for v in t) for t in initial_policy_pool(testbed))
+    pool = initial_policy_pool(testbed, testbed_options=json.loads(options_json))
+    return tuple(tuple(float(v) for v in t) for t in pool)
 
 
 def run_metadata(testbed: str, algorithm: str, initial_policy: int, seed: int, iterations: int,
-                 trials_per_iteration: int, overrides: dict | None = None) -> dict:
-    """Everything that determines a run's CSV: names, seeds, theta0 and the learner config."""
+                 trials_per_iteration: int, overrides: dict | None = None,
+                 testbed_options: dict | None = None) -> dict:
+    """Everything that determines a run's CSV: names, seeds, theta0, the learner config (and gym_* options)."""
     overrides = dict(overrides or {})
+    options = _options_for(testbed, testbed_options)
     config = make_config(algorithm, trials_per_iteration=int(trials_per_iteration), **overrides)
-    theta0 = _pool(testbed)[int(initial_policy)]  # the Section-7 pool, drawn once per process
-    return {
+    # the Section-7 pool, drawn once per process
+    theta0 = _pool(testbed, json.dumps(options, sort_keys=True))[int(initial_policy)]
+    meta = {
         "run_name": run_name(testbed, algorithm, initial_policy, seed),
         "testbed": testbed,
         "algorithm": algorithm,
         "initial_policy": int(initial_policy),
         "theta0": [float(v) for v in theta0],
-        "param_names": list(make(testbed).policy.param_names),
+        "param_names": list(make(testbed, **options).policy.param_names),
         "seed": int(seed),
         "sim_seed": sim_seed_of(seed, initial_policy),
         "iterations": int(iterations),
         "trials_per_iteration": int(trials_per_iteration),
         "config": dataclasses.asdict(config),
     }
+    if options:
+        meta["testbed_options"] = options
+    return meta
 
 
 def run_experiment(testbed: str, algorithm: str, initial_policy: int = 0, seed: int = 0,
                    iterations: int = 50, trials_per_iteration: int = 10,
-                   overrides: dict | None = None) -> tuple[list[dict], dict]:
+                   overrides: dict | None = None, testbed_options: dict | None = None) -> tuple[list[dict], dict]:
     """One learning run; returns its CSV rows and its metadata.
 
     Parameters
@@ -204,6 +225,8 @@ def run_experiment(testbed: str, algorithm: str, initial_policy: int = 0, seed: 
         Section 7: 50 and M = 10.
     overrides : dict or None
         Learner config fields (e.g. ``{"ess_threshold": 3.0}``).
+    testbed_options : dict or None
+        ``gym_*`` options of a gym testbed.
 
     Returns
     -------
@@ -214,13 +237,15 @@ def run_experiment(testbed: str, algorithm: str, initial_policy: int = 0, seed: 
     """
     from isps_ros.runner import run_in_process
 
-    meta = run_metadata(testbed, algorithm, initial_policy, seed, iterations, trials_per_iteration, overrides)
+    meta = run_metadata(testbed, algorithm, initial_policy, seed, iterations, trials_per_iteration, overrides,
+                        testbed_options)
     config = make_config(algorithm, trials_per_iteration=int(trials_per_iteration), **dict(overrides or {}))
     t0 = time.perf_counter()
     reports = run_in_process(testbed, algorithm, iterations=int(iterations),
                              trials_per_iteration=int(trials_per_iteration), seed=int(seed),
                              sim_seed=meta["sim_seed"], config=config, per_trial=False,
-                             initial_policy=int(initial_policy))
+                             initial_policy=int(initial_policy),
+                             testbed_options=meta.get("testbed_options"))
     meta["wall_time_s"] = time.perf_counter() - t0
     return rows_from_reports(testbed, algorithm, reports), meta
 
@@ -252,7 +277,8 @@ def write_run(path: Path, rows: list[dict], meta: dict) -> None:
     """Write ``<path>`` (CSV) and its sidecar ``<path>.json``, each atomically, JSON first."""
     path = Path(path)
     _atomic_write(path.with_suffix(".json"), json.dumps(meta, indent=1, sort_keys=True) + "\n")
-    _atomic_write(path, csv_text(rows, columns_of(meta["testbed"], meta["algorithm"]), meta))
+    _atomic_write(path, csv_text(rows, columns_of(meta["testbed"], meta["algorithm"], meta.get("testbed_options")),
+                                 meta))
 
 
 def read_run(path: Path) -> tuple[list[dict], dict]:
@@ -304,8 +330,8 @@ def scouts_first(tasks: list[tuple]) -> list[tuple]:
 
 
 def _task(args: tuple) -> tuple[str, float]:
-    testbed, algorithm, k, seed, iterations, m, overrides, out = args
-    rows, meta = run_experiment(testbed, algorithm, k, seed, iterations, m, overrides)
+    testbed, algorithm, k, seed, iterations, m, overrides, out, options = args
+    rows, meta = run_experiment(testbed, algorithm, k, seed, iterations, m, overrides, options)
     write_run(Path(out) / f"{meta['run_name']}.csv", rows, meta)
     return meta["run_name"], meta["wall_time_s"]
 
@@ -370,11 +396,12 @@ def run_grid(cfg: ExperimentConfig, log: Callable[[str], None] | None = None) ->
     todo, skipped = [], []
     for tb, alg, k in grid_tasks(cfg):
         ov = applicable_overrides(alg, cfg.overrides)
-        meta = run_metadata(tb, alg, k, cfg.seed, cfg.iterations, cfg.trials_per_iteration, ov)
+        meta = run_metadata(tb, alg, k, cfg.seed, cfg.iterations, cfg.trials_per_iteration, ov, cfg.testbed_options)
         if is_complete(out / f"{meta['run_name']}.csv", meta):
             skipped.append(meta["run_name"])
         else:
-            todo.append((tb, alg, k, cfg.seed, cfg.iterations, cfg.trials_per_iteration, ov, str(out)))
+            todo.append((tb, alg, k, cfg.seed, cfg.iterations, cfg.trials_per_iteration, ov, str(out),
+                         cfg.testbed_options))
     todo = scouts_first(todo)
     log(f"grid: {len(todo) + len(skipped)} runs, {len(skipped)} already complete in {out}, "
         f"{len(todo)} to run on {cfg.workers} worker(s)")
@@ -442,7 +469,7 @@ def summarise(runs: dict) -> list[dict]:
     For LQR, also ``true_mean``/``true_stderr`` of the closed-form return of the policy run.
     """
     out = []
-    for (tb, alg), lists in sorted(runs.items(), key=lambda kv: (TESTBEDS.index(kv[0][0]), list(ALGORITHMS).index(kv[0][1]))):
+    for (tb, alg), lists in sorted(runs.items(), key=lambda kv: (testbed_order(kv[0][0]), list(ALGORITHMS).index(kv[0][1]))):
         n_it = min(len(r) for r in lists)
         for i in range(n_it):
             vals = np.array([r[i]["mean_return"] for r in lists])
@@ -508,7 +535,7 @@ def results_tables(summary: list[dict], at: Iterable[int] = REPORT_TRIALS) -> st
     by = {}
     for r in summary:
         by.setdefault(r["testbed"], {}).setdefault(r["algorithm"], {})[r["trials"]] = r
-    for tb in [t for t in TESTBEDS if t in by]:
+    for tb in sorted(by, key=testbed_order):
         algs = by[tb]
         n_runs = sorted({r["n_runs"] for a in algs.values() for r in a.values()})
         lines.append(f"### {tb} (mean return ± s.e. over {'/'.join(map(str, n_runs))} initial policies)\n")

@@ -24,7 +24,13 @@ MODULES = {
     "cartpole_sim": "sim_nodes.cartpole_sim",
     "mountain_car_sim": "sim_nodes.mountain_car_sim",
     "acrobot_sim": "sim_nodes.acrobot_sim",
+    "gym_sim": "sim_nodes.gym_sim",
 }
+
+
+#: executable name -> its default node name (the logger name of ``--log-level <name>:=debug``)
+NODE_NAMES = {"learner": "isps_learner", "gym_sim": "gym_sim",
+              **{exe: f"sim_{exe[:-4]}" for exe in MODULES if exe.endswith("_sim") and exe != "gym_sim"}}
 
 
 def param_text(value: Any) -> str:
@@ -38,11 +44,18 @@ def param_text(value: Any) -> str:
     return str(value)
 
 
-def node_command(exe: str, params: Mapping[str, Any] | None = None, node_name: str | None = None) -> list[str]:
-    """The command line of one node (``exe`` as in :data:`MODULES`)."""
+def node_command(exe: str, params: Mapping[str, Any] | None = None, node_name: str | None = None,
+                 debug_log: bool = False) -> list[str]:
+    """The command line of one node (``exe`` as in :data:`MODULES`).
+
+    ``debug_log`` sets the node's logger to DEBUG, which adds its per-trial lines
+    (``accepted trial <id>``, ``sent trial <id>``: the ledgers of the fault tests).
+    """
     cmd = [sys.executable, "-m", MODULES[exe], "--ros-args"]
     if node_name:
         cmd += ["-r", f"__node:={node_name}"]
+    if debug_log:
+        cmd += ["--log-level", f"{node_name or NODE_NAMES[exe]}:=debug"]
     for k, v in (params or {}).items():
         cmd += ["-p", f"{k}:={param_text(v)}"]
     return cmd
@@ -59,9 +72,10 @@ def ros_env(domain_id: int | None = None, base: Mapping[str, str] | None = None)
     return env
 
 
-def start(exe: str, params=None, env=None, node_name=None, **popen) -> subprocess.Popen:
+def start(exe: str, params=None, env=None, node_name=None, debug_log: bool = False, **popen) -> subprocess.Popen:
     """Start a node process (its own process group, so :func:`stop` reaches it alone)."""
-    return subprocess.Popen(node_command(exe, params, node_name), env=env, start_new_session=True, **popen)
+    return subprocess.Popen(node_command(exe, params, node_name, debug_log), env=env, start_new_session=True,
+                            **popen)
 
 
 def stop(proc: subprocess.Popen, timeout: float = 5.0) -> int | None:
@@ -80,4 +94,4 @@ def stop(proc: subprocess.Popen, timeout: float = 5.0) -> int | None:
     return proc.poll()
 
 
-__all__ = ["MODULES", "ROOT", "node_command", "param_text", "ros_env", "start", "stop"]
+__all__ = ["MODULES", "NODE_NAMES", "ROOT", "node_command", "param_text", "ros_env", "start", "stop"]

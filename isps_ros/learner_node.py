@@ -23,7 +23,12 @@ then writes the final JSON and exits.
 
 Exit status: 0 after the last iteration (final policy written to
 ``<bag>.final.json``), 2 for bad parameters or replay bags, 1 on an internal
-error, 0 on Ctrl-C / SIGTERM (the bag is closed properly in every case).
+error, 0 on Ctrl-C / SIGTERM (the bag is closed properly in every case; one signal
+stops the node within about 0.1 s after the callback running at that moment,
+:mod:`isps_ros.node_glue`).
+
+Logging: one INFO line per iteration; the per-trial lines (``accepted trial ...``) are
+DEBUG (``--ros-args --log-level isps_learner:=debug`` shows them).
 """
 from __future__ import annotations
 
@@ -33,13 +38,13 @@ import time
 from pathlib import Path
 
 import rclpy
-from rcl_interfaces.msg import ParameterDescriptor, SetParametersResult
+from rcl_interfaces.msg import SetParametersResult
 from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
 from rclpy.node import Node
 from rclpy.task import Future
 
 from isps_ros import bag as bagmod
-from isps_ros import wire
+from isps_ros import node_glue, wire
 from isps_ros.learners import ALGORITHMS, make_config, spec_for
 from isps_ros.run_config import Option, RunConfig, coerce, options_of, run_options
 from isps_ros.session import LearnerSession, Outcome
@@ -97,10 +102,8 @@ class LearnerNode(Node):
 
     # ------------------------------------------------------------------ parameters
     def _declare(self, opt: Option, default) -> None:
-        desc = ParameterDescriptor(description=opt.doc, dynamic_typing=True,
-                                   read_only=opt.name not in RUNTIME_PARAMETERS)
         self._options[opt.name] = opt
-        self.declare_parameter(opt.name, default, desc)
+        node_glue.declare_option(self, opt.name, default, opt.doc, opt.name not in RUNTIME_PARAMETERS, opt.item)
 
     def _value(self, name: str):
         return coerce(self._options[name], self.get_parameter(name).value)
@@ -158,7 +161,7 @@ class LearnerNode(Node):
         self.final_path = self.run.resolved_final_json(self.bag_path)
         try:
             self.bag_path.parent.mkdir(parents=True, exist_ok=True)
-            self.bag = bagmod.BagWriter(self.bag_path, self.run.testbed)
+            self.bag = bagmod.BagWriter(self.bag_path, self.run.testbed, testbed_options=self.run.testbed_options())
         except FileExistsError:
             raise StartupError(f"bag {str(self.bag_path)!r} already exists; a recording is never overwritten") from None
         except OSError as exc:
@@ -176,6 +179,10 @@ class LearnerNode(Node):
             if c.testbed != self.run.testbed:
                 raise StartupError(f"replay bag {path!r} is for testbed {c.testbed!r}, this learner runs "
                                    f"{self.run.testbed!r}")
+            if c.testbed_options and c.testbed_options != self.run.testbed_options():
+                raise StartupError(f"replay bag {path!r} was recorded with testbed options {c.testbed_options}, "
+                                   f"this learner has {self.run.testbed_options()}; give it the same gym_* "
+                                   "parameters")
             if c.corrupt:
                 raise StartupError(f"replay bag {path!r} is corrupt: {c.message}; refusing to resume from a "
                                    "memory with a hole in it (recover the readable part with isps offline, or "
@@ -244,7 +251,7 @@ class LearnerNode(Node):
         n_pol = self.session.received(trial.policy_id)
         cur = self.session.current
         late = " (late: after the final policy)" if self._draining else ""
-        self.get_logger().info(f"accepted trial {trial.trial_id}: {n_pol} of policy {trial.policy_id}, "
+        self.get_logger().debug(f"accepted trial {trial.trial_id}: {n_pol} of policy {trial.policy_id}, "
                                f"{self.session.memory.n_trials} in memory{late}")
         if self._draining:
             self._last_activity = time.monotonic()
@@ -334,14 +341,14 @@ class LearnerNode(Node):
 
 def main(args=None) -> int:
     """Entry point of ``ros2 run isps_ros learner``; returns the exit status."""
-    rclpy.init(args=args)
+    node_glue.init(args)
     node = None
     status = 0
     try:
         node = LearnerNode()
         executor = SingleThreadedExecutor()
         executor.add_node(node)
-        executor.spin_until_future_complete(node.done)
+        node_glue.spin_until(executor, node.done.done)
         status = 0
     except StartupError as exc:
         print(f"[{NODE_NAME}] error: {exc}", file=sys.stderr)

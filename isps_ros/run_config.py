@@ -19,14 +19,18 @@ from pathlib import Path
 from typing import Any
 
 from isps_ros.learners import ALGORITHMS
-from isps_ros.testbeds import TESTBEDS
+from isps_ros.testbeds import GymOptions, check_name, testbed_options
 
 
 @dataclass
-class RunConfig:
-    """Run-level settings of a learning run (the learner's config holds the rest)."""
+class RunConfig(GymOptions):
+    """Run-level settings of a learning run (the learner's config holds the rest).
 
-    #: testbed of the paper's appendix: lqr, cartpole, mountain_car or acrobot
+    The ``gym_*`` fields (:class:`~isps_ros.testbeds.gym.GymOptions`) configure a
+    ``gym:<id>`` testbed and must stay at their defaults for the paper's testbeds.
+    """
+
+    #: testbed: lqr, cartpole, mountain_car, acrobot (the paper's appendix), or gym:<Gymnasium id>, e.g. gym:InvertedPendulum-v5
     testbed: str = "lqr"
     #: registered learner name (isps_ros.learners.ALGORITHMS), e.g. ours, ps, cmaes
     algorithm: str = "ours"
@@ -52,14 +56,19 @@ class RunConfig:
     max_trial_bytes: int = 64 * 1024 * 1024
 
     def __post_init__(self):
-        if self.testbed not in TESTBEDS:
-            raise ValueError(f"testbed {self.testbed!r} is unknown; choose one of {', '.join(TESTBEDS)}")
+        check_name(self.testbed)
+        self.gym_obs_scale = [float(v) for v in self.gym_obs_scale]
+        self.gym_pool_low = [float(v) for v in self.gym_pool_low]
+        self.gym_pool_high = [float(v) for v in self.gym_pool_high]
+        self.testbed_options()  # ValueError for gym_* options on a paper testbed
         if self.algorithm not in ALGORITHMS:
             raise ValueError(f"algorithm {self.algorithm!r} is unknown; choose one of {', '.join(ALGORITHMS)}")
         for name in ("iterations", "seed", "initial_policy"):
             v = getattr(self, name)
             if isinstance(v, bool) or not isinstance(v, int):
                 raise ValueError(f"{name} must be an integer, got {v!r}")
+        if isinstance(self.gym_horizon, bool) or not isinstance(self.gym_horizon, int) or self.gym_horizon < 0:
+            raise ValueError(f"gym_horizon must be an integer >= 0, got {self.gym_horizon!r}")
         if self.iterations < 1:
             raise ValueError(f"iterations must be >= 1, got {self.iterations}")
         if self.seed < 0:
@@ -73,7 +82,7 @@ class RunConfig:
         if self.initial_theta:
             from isps_ros.testbeds import make
 
-            names = make(self.testbed).policy.param_names
+            names = make(self.testbed, **self.testbed_options()).policy.param_names
             if len(self.initial_theta) != len(names):
                 raise ValueError(f"initial_theta for {self.testbed} needs {len(names)} values "
                                  f"({', '.join(names)}), got {len(self.initial_theta)}")
@@ -91,11 +100,15 @@ class RunConfig:
         if self.bag and any(Path(self.bag).resolve() == Path(p).resolve() for p in self.replay):
             raise ValueError(f"bag {self.bag!r} is also a replay bag; record the resumed run to a new file")
 
+    def testbed_options(self) -> dict:
+        """The keyword arguments of ``testbeds.make(self.testbed, ...)`` (the gym_* options of a gym testbed)."""
+        return testbed_options(self.testbed, self)
+
     def resolved_bag(self, stamp: str) -> Path:
         """The output bag path (``bag``, or the default name under ``runs/`` with ``stamp``)."""
         if self.bag:
             return Path(self.bag)
-        return Path("runs") / f"{self.testbed}-{self.algorithm}-s{self.seed}-{stamp}.mcap"
+        return Path("runs") / f"{self.testbed.replace(':', '_')}-{self.algorithm}-s{self.seed}-{stamp}.mcap"
 
     def resolved_final_json(self, bag_path: Path) -> Path:
         """Where the final policy goes: ``final_json`` or ``<bag without .mcap>.final.json``."""
@@ -127,7 +140,8 @@ class Option:
     item: type | None = None
 
 
-_LIST_ITEMS = {"replay": str, "initial_theta": float}
+_LIST_ITEMS = {"replay": str, "initial_theta": float, "gym_obs_scale": float, "gym_pool_low": float,
+               "gym_pool_high": float}
 
 
 def field_docs(cls) -> dict[str, str]:

@@ -50,6 +50,7 @@ def run_in_process(
     replay: Sequence = (),
     on_iteration: Callable[[IterationReport], None] | None = None,
     session_out: list | None = None,
+    testbed_options: dict | None = None,
 ) -> list[IterationReport]:
     """Run a learner against one in-process simulator.
 
@@ -80,6 +81,8 @@ def run_in_process(
         Called with each :class:`IterationReport` as it ends.
     session_out : list or None
         If given, the :class:`LearnerSession` is appended (to read the memory or final policy).
+    testbed_options : dict or None
+        ``gym_*`` options of a gym testbed (:class:`isps_ros.testbeds.gym.GymOptions` fields).
 
     Returns
     -------
@@ -95,7 +98,8 @@ def run_in_process(
         raise ValueError(f"trials_per_iteration={trials_per_iteration} but config has {config.trials_per_iteration}")
     run = RunConfig(testbed=testbed, algorithm=algorithm, iterations=int(iterations), seed=int(seed),
                     initial_policy=int(initial_policy),
-                    initial_theta=[] if theta0 is None else [float(v) for v in np.asarray(theta0, float)])
+                    initial_theta=[] if theta0 is None else [float(v) for v in np.asarray(theta0, float)],
+                    **dict(testbed_options or {}))
     session = LearnerSession(run, config)
     if session_out is not None:
         session_out.append(session)
@@ -103,7 +107,7 @@ def run_in_process(
         from isps_ros import bag
 
         session.restore([bag.read_bag(r) if not hasattr(r, "trials") else r for r in replay])
-    sim = EpisodeSource(testbed, sim_name, sim_seed)
+    sim = EpisodeSource(testbed, sim_name, sim_seed, testbed_options=run.testbed_options())
     reports: list[IterationReport] = []
 
     def deliver(out):

@@ -116,7 +116,7 @@ class LearnerSession:
 
     def __init__(self, run: RunConfig, config=None):
         self.run = run
-        self.testbed = make_testbed(run.testbed)
+        self.testbed = make_testbed(run.testbed, **run.testbed_options())
         self.config = config if config is not None else make_config(run.algorithm)
         self.trials_per_iteration = int(self.config.trials_per_iteration)
         self.param_names = list(self.testbed.policy.param_names)
@@ -159,7 +159,8 @@ class LearnerSession:
             return np.array(self.run.initial_theta, dtype=float)
         from isps_ros.testbeds.pool import initial_policy_pool
 
-        return np.array(initial_policy_pool(self.run.testbed)[self.run.initial_policy], dtype=float)
+        pool = initial_policy_pool(self.run.testbed, testbed_options=self.run.testbed_options())
+        return np.array(pool[self.run.initial_policy], dtype=float)
 
     def _announce(self, theta: np.ndarray, n_trials: int, iteration: int) -> wire.PolicyAnnouncement:
         pid = f"p{self._next_pid:04d}"

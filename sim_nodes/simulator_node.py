@@ -22,8 +22,10 @@ incarnation : int
     trial ids it sends for a policy its previous life ran are refused as duplicates
     (never counted twice), and it resumes after the learner's next re-request.
 
-Every trial published is logged (``sent trial <id>``) and the total is printed
-at exit (``sent <n> trials``): the ledger a post-mortem compares with the bag.
+Every trial published is logged at DEBUG (``sent trial <id>``; ``--ros-args
+--log-level <node name>:=debug``) and the total is printed at exit (``sent <n>
+trials``): the ledger a post-mortem compares with the bag.  One SIGINT or SIGTERM
+stops the node (:mod:`isps_ros.node_glue`).
 
 Episodes run on a worker thread, so the subscription keeps receiving policy
 updates while an episode runs; the decision logic (which policy, how many
@@ -36,10 +38,10 @@ import threading
 
 import rclpy
 from rcl_interfaces.msg import ParameterDescriptor, SetParametersResult
-from rclpy.executors import ExternalShutdownException
+from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
 from rclpy.node import Node
 
-from isps_ros import wire
+from isps_ros import node_glue, wire
 from isps_ros.episodes import EpisodeSource
 
 
@@ -56,9 +58,8 @@ class SimulatorNode(Node):
         Registry name of the testbed.
     """
 
-    def __init__(self, testbed: str, **kwargs):
-        super().__init__(f"sim_{testbed}", **kwargs)
-        self.testbed_name = testbed
+    def __init__(self, testbed: str, node_name: str | None = None, **kwargs):
+        super().__init__(node_name or f"sim_{testbed}", **kwargs)
         self._started = False
         self.add_on_set_parameters_callback(self._on_set_parameters)
         try:
@@ -73,12 +74,18 @@ class SimulatorNode(Node):
             self.declare_parameter("incarnation", 0, ParameterDescriptor(
                 description="0 on first start; 1, 2, ... when restarted during a run (sender <name>.r<k>)",
                 read_only=True))
+            self.testbed_name, options = self._testbed(testbed)
+        except StartupError:
+            raise
         except Exception as exc:  # InvalidParameterValueException / InvalidParameterTypeException
             raise StartupError(str(exc)) from None
         name = self.get_parameter("name").value
         self.episode_delay = float(self.get_parameter("episode_delay").value)
-        self.source = EpisodeSource(testbed, name, self.get_parameter("seed").value,
-                                    self.get_parameter("incarnation").value)
+        try:
+            self.source = EpisodeSource(self.testbed_name, name, self.get_parameter("seed").value,
+                                        self.get_parameter("incarnation").value, testbed_options=options)
+        except ValueError as exc:
+            raise StartupError(str(exc)) from None
         name = self.source.name
         #: trials published so far
         self.published = 0
@@ -93,8 +100,12 @@ class SimulatorNode(Node):
         self._worker = threading.Thread(target=self._work, name=f"{name}-episodes", daemon=True)
         self._started = True
         self._worker.start()
-        self.get_logger().info(f"simulator {name} ({testbed}), seed {self.source.seed}, "
+        self.get_logger().info(f"simulator {name} ({self.testbed_name}), seed {self.source.seed}, "
                                f"episode_delay {self.episode_delay} s: waiting for {wire.POLICY_TOPIC}")
+
+    def _testbed(self, testbed: str) -> tuple[str, dict]:
+        """The testbed name and its ``make`` options (a subclass declares parameters for them)."""
+        return testbed, {}
 
     def _on_set_parameters(self, params) -> SetParametersResult:
         for p in params:
@@ -169,7 +180,7 @@ class SimulatorNode(Node):
             except Exception:  # noqa: BLE001 - the context is shutting down
                 return
             self.published += 1
-            self.get_logger().info(f"sent trial {trials[0].trial_id}")
+            self.get_logger().debug(f"sent trial {trials[0].trial_id}")
 
     def destroy_node(self):
         self._stop.set()
@@ -179,14 +190,19 @@ class SimulatorNode(Node):
         return super().destroy_node()
 
 
-def main(testbed: str, args=None) -> int:
-    """Run a simulator node of ``testbed`` until Ctrl-C / SIGTERM; returns the exit status."""
-    rclpy.init(args=args)
+def main(testbed: str, args=None, node_class=None) -> int:
+    """Run a simulator node of ``testbed`` until Ctrl-C / SIGTERM; returns the exit status.
+
+    ``node_class`` (default :class:`SimulatorNode`) is called with ``testbed``.
+    """
+    node_glue.init(args)
     node = None
     status = 0
     try:
-        node = SimulatorNode(testbed)
-        rclpy.spin(node)
+        node = (node_class or SimulatorNode)(testbed)
+        executor = SingleThreadedExecutor()
+        executor.add_node(node)
+        node_glue.spin_until(executor)
     except StartupError as exc:
         print(f"[sim_{testbed}] error: {exc}", file=sys.stderr)
         status = 2

@@ -46,7 +46,7 @@ def test_wrong_theta_length_names_the_parameters(capsys):
 def test_unknown_testbed_and_bad_trials(capsys):
     with pytest.raises(SystemExit) as e:
         main(["evaluate", "--testbed", "pendulum", "--theta", "1"])
-    assert e.value.code != 0 and "invalid choice" in capsys.readouterr().err
+    assert e.value.code != 0 and "testbed 'pendulum' is unknown" in capsys.readouterr().err
     with pytest.raises(SystemExit) as e:
         main(["evaluate", "--testbed", "lqr", "--theta", "1", "1", "--trials", "0"])
     assert e.value.code != 0

@@ -96,6 +96,35 @@ def test_lqr_run_matches_in_process_and_replay_resumes(tmp_path, env):
     assert {t.trial_id for t in bagmod.read_bag(bag1).trials} <= {t.trial_id for t in c2.trials}
 
 
+def test_gym_sim_and_learner_on_inverted_pendulum(tmp_path, env):
+    """learner + gym_sim (MuJoCo InvertedPendulum-v5) over DDS = the in-process run; the bag learns offline."""
+    pytest.importorskip("gymnasium")
+    opts = {"gym_horizon": 100}
+    bag = tmp_path / "ip.mcap"
+    sim = launch.start("gym_sim", {"env_id": "InvertedPendulum-v5", "seed": 5, **opts}, env=env,
+                       stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    try:
+        status, out = _run_learner({"testbed": "gym:InvertedPendulum-v5", "iterations": 3, "trials_per_iteration": 5,
+                                    "seed": 0, "bag": str(bag), "request_timeout": 30.0, **opts}, env, timeout=90)
+    finally:
+        launch.stop(sim)
+    assert status == 0, out
+    assert "iter 3/3" in out and "accepted trial" not in out  # per-trial lines are DEBUG
+    final = json.loads(bag.with_suffix(".final.json").read_text())
+    assert final["testbed"] == "gym:InvertedPendulum-v5" and final["param_names"][-1] == "sigma_a0"
+    reports = run_in_process("gym:InvertedPendulum-v5", "ours", iterations=3, trials_per_iteration=5, seed=0,
+                             sim_seed=5, sim_name="gym_sim", testbed_options=opts)
+    for a, b in zip(_published_thetas(bag), [r.theta for r in reports]):
+        np.testing.assert_allclose(a, b, rtol=0, atol=1e-12)
+    np.testing.assert_allclose(final["theta"], reports[-1].next_theta, rtol=0, atol=1e-12)
+    c = bagmod.read_bag(bag)
+    assert len(c.trials) == 15 and c.testbed_options["gym_horizon"] == 100
+    assert all(t.horizon == 100 and t.trial_id.startswith("gym_sim/") for t in c.trials)
+    from isps_ros.cli import offline
+
+    np.testing.assert_allclose(offline([str(bag)])["theta"], final["theta"], rtol=0, atol=1e-8)
+
+
 def test_second_simulator_raises_throughput(tmp_path, env):
     bag = tmp_path / "two.mcap"
     delay = 0.3
@@ -227,7 +256,7 @@ def test_colcon_build_and_ament_index_resolve_every_executable(tmp_path, env):
     code = ("from ament_index_python import get_package_prefix; import os, sys;"
             "p = get_package_prefix('isps_ros');"
             "print(p); [print(os.path.join(p, 'lib', 'isps_ros', e)) for e in sys.argv[1:]]")
-    exes = ["learner", "lqr_sim", "cartpole_sim", "mountain_car_sim", "acrobot_sim", "isps"]
+    exes = ["learner", "lqr_sim", "cartpole_sim", "mountain_car_sim", "acrobot_sim", "gym_sim", "isps"]
     r = subprocess.run([sys.executable, "-c", code, *exes], env=benv, capture_output=True, text=True, timeout=60,
                        cwd=tmp_path)
     assert r.returncode == 0, r.stderr

@@ -53,7 +53,9 @@ class Node:
     def __init__(self, exe, params, env, log, node_name=None):
         self.log = log
         self._f = open(log, "w")
-        self.proc = launch.start(exe, params, env=env, node_name=node_name, stdout=self._f, stderr=subprocess.STDOUT)
+        # DEBUG: the per-trial lines (accepted/sent trial <id>) are the ledgers these tests compare
+        self.proc = launch.start(exe, params, env=env, node_name=node_name, debug_log=True, stdout=self._f,
+                                 stderr=subprocess.STDOUT)
 
     def text(self) -> str:
         if not self._f.closed:

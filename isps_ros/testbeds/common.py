@@ -5,7 +5,7 @@ This module never imports rclpy.
 """
 from __future__ import annotations
 
-from typing import Callable
+from typing import Any, Callable
 
 import numpy as np
 
@@ -132,7 +132,39 @@ def check_n_trials(n_trials: int) -> int:
     return n
 
 
-class FeatureGaussianPolicy(Policy):
+class FeatureMemo:
+    """Memo of a policy's theta-free features of the stored states (a mixin).
+
+    The estimators evaluate the same stored states under hundreds of thetas per
+    search; the features do not depend on theta.  An array counts as immutable
+    when it owns its data and is read-only (``ReturnEstimator`` makes its
+    time-major copies so); any other array is recomputed every call.
+    """
+
+    #: how many immutable state arrays keep their features memoised
+    memo_size = 2
+
+    def _memoised(self, states: np.ndarray, compute: Callable[[np.ndarray], Any]) -> Any:
+        """``compute(states)``, memoised when ``states`` is an immutable array."""
+        frozen = states.base is None and not states.flags.writeable
+        memo = self.__dict__.setdefault("_memo", [])
+        if frozen:
+            for ref, value in memo:
+                if ref is states:
+                    return value
+        value = compute(states)
+        if frozen:
+            memo.insert(0, (states, value))
+            del memo[self.memo_size :]
+        return value
+
+    def __getstate__(self):
+        state = self.__dict__.copy()
+        state.pop("_memo", None)  # a cache, not state: never pickled
+        return state
+
+
+class FeatureGaussianPolicy(FeatureMemo, Policy):
     """u ~ N(offset(s) + K^T phi(s), sigma_eff^2), theta = (K_1, ..., K_nf, sigma).
 
     The Gaussian policy class of the cartpole and acrobot testbeds (appendix (ii), (iv)).
@@ -156,33 +188,9 @@ class FeatureGaussianPolicy(Policy):
         batch, single = as_theta_batch(theta, self.n_params)
         return batch[:, :-1], batch[:, -1], single
 
-    #: how many immutable state arrays keep their features memoised
-    memo_size = 2
-
     def _phi_offset(self, states: np.ndarray) -> tuple[np.ndarray, np.ndarray | float]:
-        """phi(s) and offset(s), memoised for immutable arrays.
-
-        The estimators evaluate the same stored states under hundreds of thetas per
-        search; the features do not depend on theta.  An array counts as immutable
-        when it owns its data and is read-only (``ReturnEstimator`` makes its
-        time-major copies so); any other array is recomputed every call.
-        """
-        frozen = states.base is None and not states.flags.writeable
-        memo = self.__dict__.setdefault("_memo", [])
-        if frozen:
-            for ref, phi, off in memo:
-                if ref is states:
-                    return phi, off
-        phi, off = self.features(states), self.offset(states)
-        if frozen:
-            memo.insert(0, (states, phi, off))
-            del memo[self.memo_size :]
-        return phi, off
-
-    def __getstate__(self):
-        state = self.__dict__.copy()
-        state.pop("_memo", None)  # a cache, not state: never pickled
-        return state
+        """phi(s) and offset(s), memoised for immutable arrays (:class:`FeatureMemo`)."""
+        return self._memoised(states, lambda s: (self.features(s), self.offset(s)))
 
     def log_prob(self, theta, states, actions):
         K, sigma_p, single = self._split(theta)

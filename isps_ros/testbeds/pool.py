@@ -64,8 +64,12 @@ def achieves_worst_return(testbed: Testbed, theta: np.ndarray, rng: np.random.Ge
 
 
 def draw_pool(testbed_name: str, n: int = 10, seed: int = 0, n_eval_trials: int = N_EVAL_TRIALS,
-              max_candidates: int = 100_000) -> Pool:
+              max_candidates: int = 100_000, testbed_options: dict | None = None) -> Pool:
     """Draw candidates until ``n`` do not achieve the worst return (see module docstring).
+
+    A ``gym:<id>`` testbed (``testbed_options``: its ``gym_*`` options) draws from its
+    ``pool_box()`` and, its worst return being unknown (``worst_return is None``),
+    accepts every candidate without running it.
 
     Raises
     ------
@@ -74,13 +78,15 @@ def draw_pool(testbed_name: str, n: int = 10, seed: int = 0, n_eval_trials: int 
     RuntimeError
         If ``max_candidates`` are drawn before ``n`` are accepted.
     """
-    tb = make(testbed_name)
-    low, high = (np.array(b, dtype=float) for b in POOL_BOXES[testbed_name])
+    tb = make(testbed_name, **(testbed_options or {}))
+    box = POOL_BOXES[testbed_name] if testbed_name in POOL_BOXES else tb.pool_box()
+    low, high = (np.array(b, dtype=float) for b in box)
     rng = np.random.default_rng(seed)
     accepted, index = [], []
     for i in range(max_candidates):
         theta = rng.uniform(low, high)
-        if not achieves_worst_return(tb, theta, np.random.default_rng([seed, i]), n_eval_trials):
+        if tb.worst_return is None or not achieves_worst_return(tb, theta, np.random.default_rng([seed, i]),
+                                                                n_eval_trials):
             accepted.append(theta)
             index.append(i)
             if len(accepted) == n:
@@ -89,22 +95,24 @@ def draw_pool(testbed_name: str, n: int = 10, seed: int = 0, n_eval_trials: int 
 
 
 def initial_policy_pool(testbed_name: str, n: int = 10, seed: int = 0,
-                        n_eval_trials: int = N_EVAL_TRIALS) -> np.ndarray:
+                        n_eval_trials: int = N_EVAL_TRIALS, testbed_options: dict | None = None) -> np.ndarray:
     """The Section-7 pool: ``n`` random initial policies that beat the worst return.
 
     Parameters
     ----------
     testbed_name : str
-        One of ``TESTBEDS``.
+        One of ``TESTBEDS`` or ``gym:<id>``.
     n : int
         Pool size (the paper uses 10 initial policies).
     seed : int
         Deterministic: the same seed gives the same pool.
     n_eval_trials : int
         Trials of the rejection test per candidate.
+    testbed_options : dict or None
+        ``gym_*`` options of a gym testbed (:func:`draw_pool`).
 
     Returns
     -------
     ndarray, shape (n, n_params)
     """
-    return draw_pool(testbed_name, n, seed, n_eval_trials).thetas
+    return draw_pool(testbed_name, n, seed, n_eval_trials, testbed_options=testbed_options).thetas
