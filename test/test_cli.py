@@ -63,3 +63,20 @@ def test_python_dash_m_subprocess_json():
     bad_cmd = [sys.executable, "-m", "isps_ros.cli", "evaluate", "--testbed", "lqr", "--theta", "1"]
     bad = subprocess.run(bad_cmd, cwd=ROOT, env=env, capture_output=True, text=True, timeout=120)
     assert bad.returncode != 0 and "needs 2 values (K1 K2)" in bad.stderr
+
+
+def test_reproduce_without_matplotlib_is_one_error_line(tmp_path, monkeypatch, capsys):
+    monkeypatch.setitem(sys.modules, "matplotlib", None)  # import matplotlib -> ImportError
+    assert main(["reproduce", "--quick", "--out", str(tmp_path / "q")]) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and err.startswith("isps reproduce: error: the figures need matplotlib"), err
+    assert not (tmp_path / "q").exists()  # nothing ran
+
+
+def test_demo_uses_the_users_ros_domain_id():
+    from isps_ros.demo import demo_domain
+
+    assert demo_domain({"ROS_DOMAIN_ID": "42"}, 7) == (42, "yours")
+    assert demo_domain({"ROS_DOMAIN_ID": "42", "ISPS_DEMO_DOMAIN_ID": "9"}, 7)[0] == 9
+    assert demo_domain({}, 7) == (8, "private: ROS_DOMAIN_ID is not set")
+    assert demo_domain({"ROS_DOMAIN_ID": ""}, 99)[0] == 100

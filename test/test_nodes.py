@@ -125,6 +125,23 @@ def test_gym_sim_and_learner_on_inverted_pendulum(tmp_path, env):
     np.testing.assert_allclose(offline([str(bag)])["theta"], final["theta"], rtol=0, atol=1e-8)
 
 
+def test_empty_list_parameters_are_typed_arrays(tmp_path, env):
+    """ros2 param get shows a string / double array, not 'Byte values are: []' (issue 12)."""
+    code = ("import sys; from isps_ros import node_glue; node_glue.init(sys.argv);"
+            "from isps_ros.learner_node import LearnerNode; from rclpy.parameter import Parameter;"
+            "n = LearnerNode();"
+            "print(*[f'{k}={n.get_parameter(k).type_.name}:{n.describe_parameter(k).read_only}' for k in "
+            "('replay', 'initial_theta', 'gym_obs_scale')]); n.destroy_node()")
+    r = subprocess.run([sys.executable, "-c", code, "--ros-args", "-p", f"bag:={tmp_path}/p.mcap"], env=env,
+                       capture_output=True, text=True, timeout=60)
+    assert r.returncode == 0, r.stderr
+    assert r.stdout.split() == ["replay=STRING_ARRAY:True", "initial_theta=DOUBLE_ARRAY:True",
+                                "gym_obs_scale=DOUBLE_ARRAY:True"], r.stdout
+    r = subprocess.run([sys.executable, "-c", code, "--ros-args", "-p", f"bag:={tmp_path}/q.mcap",
+                        "-p", "initial_theta:=[1, 2]"], env=env, capture_output=True, text=True, timeout=60)
+    assert r.returncode == 0, r.stdout + r.stderr  # integers still accepted (dynamic typing, coerced to float)
+
+
 def test_second_simulator_raises_throughput(tmp_path, env):
     bag = tmp_path / "two.mcap"
     delay = 0.3
