@@ -17,7 +17,7 @@ setup(
     ],
     # gymnasium[mujoco]: the gym:<id> testbeds and gym_sim (MuJoCo tasks need the extra)
     install_requires=["numpy>=1.24", "scipy>=1.10", "mcap>=1.1", "mcap-ros2-support>=0.5",
-                      "gymnasium[mujoco]>=1.0"],
+                      "gymnasium[mujoco]>=1.0,<2"],
     extras_require={
         # ROS 2 Jazzy from PyPI wheels, for machines without a sourced distro.
         "ros": [
