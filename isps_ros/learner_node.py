@@ -1,7 +1,9 @@
 """The learner node ``isps_learner``: trial memory + learner, topic-driven trials, MCAP recording.
 
 Run it with ``ros2 run isps_ros learner --ros-args -p testbed:=cartpole -p iterations:=8``
-or, without a ROS distro, ``python -m isps_ros.learner_node --ros-args -p ...``.
+or, without a ROS distro, ``python -m isps_ros.learner_node --ros-args -p ...``.  The
+testbed may be any Gymnasium environment, ``-p testbed:=gym:InvertedPendulum-v5`` (with
+``gym_sim`` as its simulator and the same ``gym_*`` parameters on both nodes).
 
 The node only declares parameters, converts messages (:mod:`isps_ros.wire`), calls
 the pure run logic (:class:`isps_ros.session.LearnerSession`) and publishes; the
@@ -9,7 +11,7 @@ topic contract is ``docs/protocol.md``.
 
 Parameters: every field of :class:`isps_ros.run_config.RunConfig` (testbed,
 algorithm, iterations, seed, bag, replay, initial_policy, initial_theta,
-request_timeout, final_json) and every field of the chosen algorithm's
+request_timeout, final_json, drain_timeout, max_trial_bytes, gym_*) and every field of the chosen algorithm's
 configuration dataclass (for ``ours``: trials_per_iteration, ess_threshold, ...),
 each with its description.  Values are type-checked in the set-parameters
 callback and the whole configuration is validated by ``RunConfig`` /

@@ -30,6 +30,8 @@ NODE_NAME = "gym_sim"
 class GymSimulatorNode(SimulatorNode):
     """A simulator node of testbed ``gym:<env_id>`` (``env_id`` and the gym_* options are parameters)."""
 
+    NODE_NAME = NODE_NAME
+
     def __init__(self, testbed: str = "gym", **kwargs):
         super().__init__(testbed, node_name=NODE_NAME, **kwargs)
 

@@ -204,7 +204,7 @@ def main(testbed: str, args=None, node_class=None) -> int:
         executor.add_node(node)
         node_glue.spin_until(executor)
     except StartupError as exc:
-        print(f"[sim_{testbed}] error: {exc}", file=sys.stderr)
+        print(f"[{getattr(node_class, 'NODE_NAME', f'sim_{testbed}')}] error: {exc}", file=sys.stderr)
         status = 2
     except (KeyboardInterrupt, ExternalShutdownException):
         pass
