@@ -23,8 +23,9 @@ keeps accepting trials still in flight until ``drain_timeout`` seconds pass
 without one (proposing the final policy again from the full memory if any came),
 then writes the final JSON and exits.
 
-Exit status: 0 after the last iteration (final policy written to
-``<bag>.final.json``), 2 for bad parameters or replay bags, 1 on an internal
+Exit status: 0 after the last iteration (final policy written to ``final_json``, by
+default the bag path with ``.mcap`` replaced by ``.final.json``: ``runs/cp.mcap`` ->
+``runs/cp.final.json``), 2 for bad parameters or replay bags, 1 on an internal
 error, 0 on Ctrl-C / SIGTERM (the bag is closed properly in every case; one signal
 stops the node within about 0.1 s after the callback running at that moment,
 :mod:`isps_ros.node_glue`).
