@@ -203,3 +203,19 @@ def test_cli_gym_testbeds(tmp_path, capsys):
     assert cli_main(["reproduce", "--testbed", "gym:Pendulum-v1", "--algorithm", "ours", "--initial-policy", "0",
                      "--iterations", "2", "--gym-horizon", "20", "--workers", "1", "--out", str(tmp_path / "g")]) == 0
     assert "gym:Pendulum-v1" in (tmp_path / "g" / "results.md").read_text()
+
+
+@pytest.mark.filterwarnings("ignore:no tuned step size")
+@pytest.mark.parametrize("env_id", ["CartPole-v1", "Pendulum-v1"])
+def test_every_registered_learner_runs_on_the_gym_policies(env_id):
+    """The gym policies implement the Policy interface: every learner works on them unchanged."""
+    from isps_ros.learners import ALGORITHMS
+
+    n = len(make(f"gym:{env_id}").policy.param_names)
+    for alg in ALGORITHMS:
+        sessions = []
+        reports = run_in_process(f"gym:{env_id}", alg, iterations=2, trials_per_iteration=4, seed=0, sim_seed=1,
+                                 testbed_options={"gym_horizon": 30}, session_out=sessions)
+        assert len(reports) == 2 and sessions[0].memory.n_trials == 8, alg
+        theta = reports[-1].next_theta
+        assert theta.shape == (n,) and np.all(np.isfinite(theta)), alg
