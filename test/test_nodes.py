@@ -123,6 +123,10 @@ def test_gym_sim_and_learner_on_inverted_pendulum(tmp_path, env):
     from isps_ros.cli import offline
 
     np.testing.assert_allclose(offline([str(bag)])["theta"], final["theta"], rtol=0, atol=1e-8)
+    # replaying it with other gym options is refused at start-up (the policy class would differ)
+    status, out = _run_learner({"testbed": "gym:InvertedPendulum-v5", "gym_horizon": 50, "replay": [str(bag)],
+                                "bag": str(tmp_path / "other.mcap")}, env, timeout=60)
+    assert status == 2 and "was recorded with testbed options" in out, out
 
 
 def test_empty_list_parameters_are_typed_arrays(tmp_path, env):
