@@ -56,6 +56,9 @@ class SimulatorNode(Node):
     ----------
     testbed : str
         Registry name of the testbed.
+    node_name : str or None
+        Default ``sim_<testbed>``.  A subclass may override :meth:`_testbed` to declare
+        the parameters that name the testbed (``gym_sim``: ``env_id`` and ``gym_*``).
     """
 
     def __init__(self, testbed: str, node_name: str | None = None, **kwargs):
