@@ -79,6 +79,8 @@ class ISPSConfig(SearchConfig):
     tr_z: float = 2.0
     #: take a global step (GP expected improvement) when the local step's LCB gain is below this many standard errors
     explore_below: float = 1.0
+    #: ... and when the GP's expected improvement there is at least this many standard errors
+    explore_ei: float = 0.0
     #: the global step's box: the testbed's pool box widened this many times (see isps_ros.surrogate.search_box)
     box_scale: float = 2.0
     #: initial side of the global step's own trust region (TuRBO): a box around the incumbent, as a fraction of the box
@@ -249,7 +251,9 @@ class TrustRegionISPSLearner(Learner):
             d["realised_last"], d["tr_z"] = self.last_calibration
         se0 = float(start.se[0])
         glob = self._global_step(memory) if not gain >= self.config.explore_below * se0 and memory.n_trials >= 2 else None
-        if glob is not None and glob[2] >= self.config.explore_below * se0:
+        if glob is not None:
+            d["gp_ei"] = glob[2]
+        if glob is not None and glob[2] >= self.config.explore_ei * se0:
             theta, pred, ei = glob
             self._last_global = (np.array(theta), float(np.max(self.policy_means(memory)[1])))
             e = est.evaluate(theta)
