@@ -8,6 +8,11 @@ the stored states' features (same run, for the ratio).
 
     python bench/bench_core.py            # full table (about a minute)
     python bench/bench_core.py --quick    # one configuration
+    python bench/bench_core.py --isps     # only: one isps proposal against one ours proposal, same memory
+
+The isps/ours comparison times ``learner.propose`` of each on the same 500-trial memory of
+real trials (isps: its local search, and its GP step where it takes one), alternating
+the two so that machine load hits both alike.
 
 Prints a Markdown table; results are copied into docs/benchmarks.md.
 """
@@ -85,6 +90,26 @@ def search_time(n_trials, horizon, algorithm="ours", repeats=3, testbed=None, me
     return t, res
 
 
+def propose_ratio(testbed: str, n_trials: int = 500, repeats: int = 5) -> dict:
+    """Median time of one isps and one ours proposal on the same memory, alternated; and their ratio."""
+    from isps_ros.learners import make_learner
+
+    mem, policy = testbed_memory(testbed, n_trials)
+    learners = {a: make_learner(a, policy, np.random.default_rng(0)) for a in ("ours", "isps")}
+    for lr in learners.values():
+        lr.propose(mem)  # builds the mixture cache (once per new batch in a run, not per call)
+    times = {a: [] for a in learners}
+    last = {}
+    for _ in range(repeats):
+        for a, lr in learners.items():
+            t0 = time.perf_counter()
+            last[a] = lr.propose(mem)
+            times[a].append(time.perf_counter() - t0)
+    med = {a: float(np.median(t)) for a, t in times.items()}
+    return {"ours": med["ours"], "isps": med["isps"], "ratio": med["isps"] / med["ours"],
+            "global_step": last["isps"].diagnostics.get("global_step", 0.0)}
+
+
 def cache_gain(n_trials, horizon, per_policy=10):
     """Time to absorb one new batch: incremental update vs full recompute, same run."""
     mem = make_memory(n_trials, horizon, per_policy=per_policy)
@@ -105,9 +130,18 @@ def cache_gain(n_trials, horizon, per_policy=10):
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--quick", action="store_true")
+    ap.add_argument("--isps", action="store_true", help="only the isps / ours proposal comparison")
     args = ap.parse_args(argv)
     print(f"machine: {platform.processor() or platform.machine()}, python {platform.python_version()}, numpy {np.__version__}")
     print()
+    print("| memory | N trials | ours propose (s, median of 5) | isps propose (s) | isps / ours | isps took a GP step |")
+    print("|---|---|---|---|---|---|")
+    for tb in (["acrobot"] if args.quick or args.isps else ["cartpole", "acrobot"]):
+        r = propose_ratio(tb)
+        print(f"| {tb} | 500 | {r['ours']:.3f} | {r['isps']:.3f} | {r['ratio']:.2f} | {'yes' if r['global_step'] else 'no'} |")
+    print()
+    if args.isps:
+        return
     print("| memory | algorithm | N trials | horizon | search call (s, median of 3) | evaluations | ESS | stop |")
     print("|---|---|---|---|---|---|---|---|")
     configs = [("ours", 500, 200)] if args.quick else [

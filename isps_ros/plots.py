@@ -26,8 +26,11 @@ _COLORS = {
     "ours": "tab:red", "ours-vec": "tab:olive", "ours-rec": "tab:purple", "ours-b": "tab:brown",
     "ours-m": "tab:pink", "ours-e": "tab:cyan", "ps": "tab:blue", "ps+m": "tab:orange", "ps+b": "tab:olive",
     "ps+e": "tab:purple", "gp": "tab:green", "isgp": "tab:gray", "reinforce": "black", "cmaes": "gold",
+    "isps": "navy", "bo": "magenta",
 }
 _MAIN = ["ours", "ps", "gp", "isgp", "reinforce", "cmaes"]
+#: the product's comparison (issue 11): isps against the paper's method and what a user already has
+_PRODUCT = ("isps", "ours", "bo", "cmaes", "gp", "ps+m")
 
 
 @dataclass(frozen=True)
@@ -61,6 +64,12 @@ PANELS = (
           ("ps", "ps+m", "ps+b", "ps+e", "ours-m", "ours-b", "ours-e", "ours")),
     Panel("acrobot_ablations", "acrobot: ablations (not in the paper)", "acrobot",
           ("ps", "ps+m", "ps+b", "ps+e", "ours-m", "ours-b", "ours-e", "ours")),
+    Panel("product_lqr", "LQR: isps against ours, bo, cmaes, gp, ps+m", "lqr", _PRODUCT),
+    Panel("product_lqr_closed_form", "LQR, closed form: isps against ours, bo, cmaes, gp, ps+m", "lqr", _PRODUCT,
+          value="true_mean"),
+    Panel("product_cartpole", "cartpole: isps against ours, bo, cmaes, gp, ps+m", "cartpole", _PRODUCT),
+    Panel("product_mountain_car", "mountain car: isps against ours, bo, cmaes, gp, ps+m", "mountain_car", _PRODUCT),
+    Panel("product_acrobot", "acrobot: isps against ours, bo, cmaes, gp, ps+m", "acrobot", _PRODUCT),
 )
 
 

@@ -79,8 +79,6 @@ class ISPSConfig(SearchConfig):
     tr_z: float = 2.0
     #: take a global step (GP expected improvement) when the local step's LCB gain is below this many standard errors
     explore_below: float = 1.0
-    #: ... and when the GP's expected improvement there is at least this many standard errors
-    explore_ei: float = 0.0
     #: the global step's box: the testbed's pool box widened this many times (see isps_ros.surrogate.search_box)
     box_scale: float = 2.0
     #: initial side of the global step's own trust region (TuRBO): a box around the incumbent, as a fraction of the box
@@ -236,36 +234,31 @@ class TrustRegionISPSLearner(Learner):
 
     # ------------------------------------------------------------------ proposals
     def propose(self, memory: TrialMemory) -> Proposal:
+        """The local step if its lower bound gains at least ``explore_below`` standard errors, else the GP step."""
         self._calibrate(memory)
         self._calibrate_region(memory)
         self.search.radius = self.radius
-        result = self.search.search(memory)
-        self.last_result = result
+        result = self.last_result = self.search.search(memory)
         est = self.search._estimator
-        start = est.evaluate(result.path[0])
+        se0 = float(est.evaluate(result.path[0]).se[0])
         gain = float(result.objective - result.start_u_hat)
         d = result.diagnostics()
-        d.update({"lcb": float(result.objective), "tr_radius": self.radius, "lcb_gain": gain,
-                  "start_se": float(start.se[0])})
+        d.update({"lcb": float(result.objective), "lcb_gain": gain, "start_se": se0, "tr_radius": self.radius,
+                  "gp_region": self.region, "gp_failures": float(self._failures)})
         if self.last_calibration is not None:
             d["realised_last"], d["tr_z"] = self.last_calibration
-        se0 = float(start.se[0])
-        glob = self._global_step(memory) if not gain >= self.config.explore_below * se0 and memory.n_trials >= 2 else None
-        if glob is not None:
-            d["gp_ei"] = glob[2]
-        if glob is not None and glob[2] >= self.config.explore_ei * se0:
-            theta, pred, ei = glob
-            self._last_global = (np.array(theta), float(np.max(self.policy_means(memory)[1])))
-            e = est.evaluate(theta)
-            d.update({"global_step": 1.0, "predicted": pred, "gp_region": self.region, "gp_ei": ei,
-                      "gp_best_before": self._last_global[1], "gp_failures": float(self._failures), "u_hat": float(e.u_hat[0]), "ess": float(e.ess[0]),
-                      "tr_divergence": float("nan")})
-            self._last = None
-            return Proposal(theta, self.config.trials_per_iteration, d)
-        div = float(self.search.divergence(est, result.theta)[0]) if result.inner_iterations else 0.0
-        self._last = (np.array(result.theta), float(result.u_hat), div)
-        d.update({"global_step": 0.0, "predicted": float(result.u_hat), "tr_divergence": div})
-        return Proposal(result.theta, self.config.trials_per_iteration, d)
+        if gain >= self.config.explore_below * se0 or memory.n_trials < 2:
+            div = float(self.search.divergence(est, result.theta)[0]) if result.inner_iterations else 0.0
+            self._last = (np.array(result.theta), float(result.u_hat), div)
+            d.update({"global_step": 0.0, "predicted": float(result.u_hat), "tr_divergence": div})
+            return Proposal(result.theta, self.config.trials_per_iteration, d)
+        theta, predicted, ei = self._global_step(memory)
+        best = float(np.max(self.policy_means(memory)[1]))
+        self._last, self._last_global = None, (np.array(theta), best)
+        e = est.evaluate(theta)
+        d.update({"global_step": 1.0, "predicted": predicted, "gp_ei": ei, "gp_best_before": best,
+                  "u_hat": float(e.u_hat[0]), "ess": float(e.ess[0]), "tr_divergence": float("nan")})
+        return Proposal(theta, self.config.trials_per_iteration, d)
 
     def recommend(self, memory: TrialMemory) -> Proposal:
         """The final policy: the local search's answer (the best lower bound), never an exploratory step."""
