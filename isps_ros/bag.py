@@ -211,7 +211,9 @@ class BagWriter:
     overwrite : bool
         Replace an existing file (default: refuse, a recording is precious).
     topics : sequence of str
-        Topics to register (default: all four protocol topics).
+        Topics to register (default: the four recorded protocol topics).
+    metadata : dict or None
+        Extra entries of the ``isps`` metadata record (e.g. ``repaired_from``).
 
     Examples
     --------
@@ -221,7 +223,7 @@ class BagWriter:
     """
 
     def __init__(self, path, testbed: str, *, sync: bool = True, overwrite: bool = False,
-                 topics=tuple(wire.TOPIC_TYPES)):
+                 topics=wire.RECORDED_TOPICS, metadata: dict | None = None):
         self.path = Path(path)
         self.testbed = testbed
         self.sync = sync
@@ -232,7 +234,8 @@ class BagWriter:
         )
         self._writer.start(profile="ros2", library=f"isps_ros {__version__} (python mcap)")
         self._writer.add_metadata("isps", {"format": BAG_FORMAT, "testbed": testbed,
-                                           "created_ns": str(time.time_ns())})
+                                           "created_ns": str(time.time_ns()),
+                                           **{str(k): str(v) for k, v in (metadata or {}).items()}})
         self._channels: dict[str, int] = {}
         self._counts: dict[str, int] = {}
         self._schemas: dict[str, int] = {}
@@ -263,6 +266,11 @@ class BagWriter:
         self._file.flush()
         if self.sync:
             os.fsync(self._file.fileno())
+
+    def commit(self) -> None:
+        """Flush and ``os.fsync`` now, whatever ``sync`` is (group commit: one fsync for many messages)."""
+        self._file.flush()
+        os.fsync(self._file.fileno())
 
     def write(self, topic: str, msg_or_raw, log_time_ns: int | None = None) -> None:
         """Write one message (object, or CDR bytes exactly as received) and make it durable."""
@@ -311,7 +319,7 @@ class BagWriter:
             return
         self._writer.add_metadata("rosbag2", {"serialized_metadata": self._rosbag2_metadata()})
         self._writer.finish()
-        self._sync()
+        self.commit()
         self._file.close()
         self.closed = True
 
@@ -629,9 +637,133 @@ def check_bag_testbed(path, expected: str) -> None:
         raise BagError(f"bag {str(path)!r} is for testbed {tb!r}, expected {expected!r}")
 
 
+# --------------------------------------------------------------------------------------
+# Repair (like ``ros2 bag reindex``): a cut-off bag rewritten as a complete MCAP
+# --------------------------------------------------------------------------------------
+
+
+@dataclass
+class RepairResult:
+    """What :func:`repair_bag` did.
+
+    Attributes
+    ----------
+    source : Path
+        The bag read.
+    output : Path or None
+        The complete bag written (None: nothing written, the source was complete).
+    kept : Path or None
+        Where the original cut-off file was kept (in-place repair only).
+    n_trials : int
+        Trials in the output (every complete trial of the source).
+    n_messages : int
+        Messages copied.
+    was_complete, corrupt : bool
+        State of the source.
+    message : str
+        One line.
+    """
+
+    source: Path
+    output: Path | None
+    kept: Path | None
+    n_trials: int
+    n_messages: int
+    was_complete: bool
+    corrupt: bool
+    message: str
+
+
+def _free_name(path: Path) -> Path:
+    if not path.exists():
+        return path
+    k = 1
+    while path.with_name(f"{path.name}.{k}").exists():
+        k += 1
+    return path.with_name(f"{path.name}.{k}")
+
+
+def repair_bag(src, dst=None, *, force: bool = False) -> RepairResult:
+    """Rewrite a bag cut off by a crash as a complete MCAP (summary, indexes, footer).
+
+    Every complete record of ``src`` is kept (:func:`scan_mcap`: every trial up to
+    the last one written in full, with the policies, progress and refusals around
+    them), with its original log time and bytes; the schemas, channels and
+    metadata are written as :class:`BagWriter` writes them, plus ``repaired_from``
+    and the original ``created_ns`` in the ``isps`` record.  ``ros2 bag``,
+    Foxglove, ``rosbags`` and the ``mcap`` reader then open it.
+
+    Parameters
+    ----------
+    src : str or Path
+    dst : str or Path or None
+        Output file (must not exist).  ``None`` repairs in place: the repaired bag
+        takes ``src``'s name and the original is kept as ``<src>.cut`` (never
+        deleted; ``.cut.1``, ... if that exists).  A complete ``src`` is left as it
+        is unless ``force``.
+    force : bool
+        Rewrite even a complete bag.
+
+    Raises
+    ------
+    MissingBagError, BagError
+        ``src`` is missing or not MCAP; ``dst`` exists; ``src`` holds a topic this
+        package does not know (not one of its bags).
+    """
+    src = Path(src)
+    scan = scan_mcap(src)
+    info = scan.metadata.get("isps", {})
+    testbed = info.get("testbed")
+    if testbed is None:
+        for m in scan.messages:
+            if m.topic == wire.TRIAL_TOPIC:
+                try:
+                    testbed = wire.decode_trial(m.data).testbed
+                    break
+                except wire.WireError:
+                    continue
+    unknown = sorted({m.topic for m in scan.messages if m.topic not in wire.TOPIC_TYPES})
+    if unknown:
+        raise BagError(f"{src}: topics {unknown} are not isps topics; this is not an isps_ros bag")
+    if scan.complete and dst is None and not force:
+        n = sum(1 for m in scan.messages if m.topic == wire.TRIAL_TOPIC)
+        return RepairResult(src, None, None, n, len(scan.messages), True, False,
+                            f"{src.name}: complete bag ({n} trial messages); nothing to repair")
+    out = Path(dst) if dst is not None else src.with_name(src.name + ".repair.tmp")
+    if dst is not None and out.exists():
+        raise BagError(f"output bag {str(out)!r} already exists; a recording is never overwritten")
+    meta = {"repaired_from": src.name}
+    if "created_ns" in info:
+        meta["created_ns"] = info["created_ns"]
+    writer = BagWriter(out, testbed or "", sync=False, overwrite=dst is None, metadata=meta)
+    n_trials = 0
+    try:
+        for m in scan.messages:
+            writer.write(m.topic, m.data, m.log_time_ns)
+            n_trials += m.topic == wire.TRIAL_TOPIC
+    finally:
+        writer.close()
+    kept = None
+    if dst is None:
+        kept = _free_name(src.with_name(src.name + ".cut"))
+        os.replace(src, kept)
+        os.replace(out, src)
+        _fsync_dir(src.parent)
+        out = src
+    else:
+        _fsync_dir(out.parent)
+    state = ("complete" if scan.complete else
+             f"corrupt ({scan.stop_reason}; trials after byte {scan.end_offset} are lost)" if scan.corrupt else
+             f"cut off ({scan.stop_reason})")
+    msg = (f"{src.name}: {state}; wrote {out} as a complete bag with {n_trials} trial messages and "
+           f"{len(scan.messages)} messages in all ({scan.end_offset} of {scan.file_size} bytes of the source used)"
+           + (f"; the original is kept as {kept}" if kept else ""))
+    return RepairResult(src, out, kept, n_trials, len(scan.messages), scan.complete, scan.corrupt, msg)
+
+
 __all__ = [
     "BagWriter", "BagError", "MissingBagError", "BagContents", "ScanResult", "RawMessage",
     "read_bag", "read_trials", "read_policies", "read_progress", "scan_mcap",
     "bag_testbed", "check_bag_testbed", "full_message_definition", "message_definition_text",
-    "type_hash", "qos_yaml", "EMBEDDED_DEFINITIONS",
+    "type_hash", "qos_yaml", "EMBEDDED_DEFINITIONS", "RepairResult", "repair_bag",
 ]

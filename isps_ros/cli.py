@@ -4,6 +4,8 @@
     isps offline --bag run.mcap [--bag more.mcap] --algorithm ours [--ess-threshold 3] [--json]
     isps experiment --testbed lqr --algorithm ours --initial-policy 0 --seed 0 --csv run.csv
     isps reproduce [--quick] [--testbed ...] [--algorithm ...] [--initial-policy 0-9] [--out DIR]
+    isps bag repair IN [OUT]      (a cut-off bag rewritten as a complete MCAP, like ros2 bag reindex)
+    isps bag info FILE
 
 To add a subcommand, write ``add_<name>_parser(subparsers)`` that registers its
 arguments and sets ``func=<handler>``, and append it to :data:`SUBCOMMANDS`.  A
@@ -334,9 +336,47 @@ def add_reproduce_parser(subparsers) -> argparse.ArgumentParser:
     p.set_defaults(func=_run_reproduce, subparser=p)
     return p
 
+def _run_bag(args: argparse.Namespace, parser: argparse.ArgumentParser) -> int:
+    from isps_ros import bag as bagmod
+
+    try:
+        if args.bag_command == "info":
+            c = bagmod.read_bag(args.file)
+            print(c.message)
+            return 0 if c.complete else 1
+        r = bagmod.repair_bag(args.input, args.output, force=args.force)
+    except (bagmod.BagError, OSError) as exc:
+        print(f"isps bag {args.bag_command}: error: {exc}", file=sys.stderr)
+        return 2
+    print(r.message)
+    return 1 if r.corrupt else 0
+
+
+def add_bag_parser(subparsers) -> argparse.ArgumentParser:
+    """Register ``isps bag repair IN [OUT]`` and ``isps bag info FILE``."""
+    p = subparsers.add_parser("bag", help="inspect or repair a recorded MCAP bag",
+                              description="Tools for the learner's MCAP bags.")
+    sub = p.add_subparsers(dest="bag_command", metavar="BAG_COMMAND", required=True)
+    r = sub.add_parser(
+        "repair", help="rewrite a bag cut off by a crash as a complete MCAP (summary and footer)",
+        description="Like 'ros2 bag reindex': read every complete record of IN (every trial up to the last "
+        "one written in full) and write it as a complete MCAP with summary, indexes and footer, which "
+        "ros2 bag, Foxglove, rosbags and the mcap reader open.  Without OUT the bag is repaired in place "
+        "and the original file is kept as IN.cut.  Exit status 0 when repaired (or already complete), "
+        "1 when IN was corrupt in the middle (the readable part was written), 2 on errors.")
+    r.add_argument("input", metavar="IN", help="the bag to repair")
+    r.add_argument("output", metavar="OUT", nargs="?", default=None,
+                   help="the repaired bag (must not exist; default: repair IN in place, keep IN.cut)")
+    r.add_argument("--force", action="store_true", help="rewrite IN in place even if it is complete")
+    i = sub.add_parser("info", help="one line: complete, or how many trials a cut-off bag holds")
+    i.add_argument("file", metavar="FILE")
+    p.set_defaults(func=_run_bag, subparser=p)
+    return p
+
 
 #: Functions that register one subcommand each.
-SUBCOMMANDS: list[Callable] = [add_evaluate_parser, add_offline_parser, add_experiment_parser, add_reproduce_parser]
+SUBCOMMANDS: list[Callable] = [add_evaluate_parser, add_offline_parser, add_experiment_parser, add_reproduce_parser,
+                               add_bag_parser]
 
 
 def build_parser() -> argparse.ArgumentParser:

@@ -27,6 +27,10 @@ This module never imports rclpy.
 """
 from __future__ import annotations
 
+import time
+from dataclasses import dataclass
+from typing import Any
+
 import numpy as np
 
 from isps_ros import wire
@@ -135,4 +139,159 @@ class EpisodeSource:
         return wire.trial_to_msg(trial, self.name, tb.state_names, tb.action_names, tb.policy.param_names)
 
 
-__all__ = ["EpisodeSource"]
+@dataclass
+class _Pending:
+    trial_id: str
+    msg: Any
+    digest: str = ""
+    last_sent: float | None = None
+    sends: int = 0
+
+
+class Outbox:
+    """Trials a simulator has sent and the learner has not acknowledged yet (bounded).
+
+    A trial joins the outbox when its episode ends and leaves it only when an
+    ``/isps/ack`` verdict for its id arrives (``accepted`` or ``already_recorded``:
+    durable in the learner's bag; ``refused:<kind>``: the learner will never take
+    it).  Until then it is due again every ``ack_timeout`` seconds (and at once
+    after :meth:`resend_all`, e.g. when a learner subscription reappears), so a
+    trial in flight when the learner died is sent to the restarted learner.  The
+    learner's duplicate check makes a resend harmless: a resent trial it already
+    recorded is acknowledged as ``already_recorded``.
+
+    When ``capacity`` trials are unacknowledged the outbox is **full**: the
+    simulator starts no new episode (back-pressure) and keeps resending until
+    acknowledgements make room.  No trial is ever dropped.
+
+    Parameters
+    ----------
+    capacity : int
+        Most unacknowledged trials (>= 1).
+    ack_timeout : float
+        Seconds after a send before the trial is due again (> 0).
+    ledger : str or path or None
+        Optional file; one line per event, flushed: ``sent <id>``, ``resent <id>``,
+        ``ack <id> <verdict>`` (the simulator's ledger for post-mortems; independent
+        of log levels).
+    clock : callable
+        Monotonic seconds (injected for tests).
+    """
+
+    #: longest wait between resends, in units of ack_timeout
+    MAX_BACKOFF = 4
+
+    def __init__(self, capacity: int = 100, ack_timeout: float = 5.0, ledger=None, clock=time.monotonic):
+        if isinstance(capacity, bool) or not isinstance(capacity, int) or capacity < 1:
+            raise ValueError(f"outbox capacity must be an integer >= 1, got {capacity!r}")
+        if not ack_timeout > 0:
+            raise ValueError(f"ack_timeout must be > 0 seconds, got {ack_timeout!r}")
+        self.capacity = capacity
+        self.ack_timeout = float(ack_timeout)
+        self.clock = clock
+        self._pending: dict[str, _Pending] = {}
+        self._ledger = open(ledger, "a", buffering=1) if ledger else None
+        #: trials acknowledged as durable / refused by the learner; resends made
+        self.acked = 0
+        self.refused = 0
+        self.resends = 0
+
+    def __len__(self) -> int:
+        return len(self._pending)
+
+    def __contains__(self, trial_id: str) -> bool:
+        return trial_id in self._pending
+
+    @property
+    def full(self) -> bool:
+        return len(self._pending) >= self.capacity
+
+    @property
+    def pending_ids(self) -> list[str]:
+        return list(self._pending)
+
+    def _log(self, line: str) -> None:
+        if self._ledger is not None:
+            self._ledger.write(line + "\n")
+
+    def add(self, trial_id: str, msg, digest: str = "") -> None:
+        """Keep a finished trial (its message, and :func:`wire.message_digest` of its bytes) until acknowledged.
+
+        It is due at once.
+        """
+        if trial_id in self._pending:
+            raise ValueError(f"trial {trial_id} is already in the outbox")
+        self._pending[trial_id] = _Pending(trial_id, msg, digest)
+
+    def due(self) -> list[tuple[str, Any, bool]]:
+        """Trials to publish now, marked as sent: ``(trial_id, msg, first_send)``, oldest first."""
+        now = self.clock()
+        out = []
+        for e in self._pending.values():
+            if e.last_sent is None or now - e.last_sent >= self._interval(e):
+                first = e.sends == 0
+                e.last_sent = now
+                e.sends += 1
+                if not first:
+                    self.resends += 1
+                self._log(("sent " if first else "resent ") + e.trial_id)
+                out.append((e.trial_id, e.msg, first))
+        return out
+
+    def next_due_in(self) -> float | None:
+        """Seconds until the next trial is due (0 if one is due now), None if empty."""
+        if not self._pending:
+            return None
+        now = self.clock()
+        return max(0.0, min(0.0 if e.last_sent is None else e.last_sent + self._interval(e) - now
+                            for e in self._pending.values()))
+
+    def _interval(self, e: _Pending) -> float:
+        # ack_timeout after the first send, then doubling up to 4 x ack_timeout: a dead learner
+        # (still matched until its DDS lease expires) does not pile up copies for its successor
+        return self.ack_timeout * min(2 ** max(0, e.sends - 1), self.MAX_BACKOFF)
+
+    def resend_all(self) -> None:
+        """Make every unacknowledged trial due now (a learner (re)appeared)."""
+        for e in self._pending.values():
+            if e.last_sent is not None:
+                e.last_sent = -float("inf")
+
+    def ack(self, trial_id: str, verdict: str, digest: str = "") -> bool:
+        """Take the learner's verdict; returns True if the trial was pending here (then removed).
+
+        A verdict whose ``digest`` is not that of the message kept here is about other
+        bytes under this id (a forged or misconfigured sender): it is ignored and the
+        trial stays pending (returns False).
+        """
+        e = self._pending.get(trial_id)
+        if e is None or (digest and e.digest and digest != e.digest):
+            return False
+        del self._pending[trial_id]
+        if wire.ack_verdict_ok(verdict):
+            self.acked += 1
+        else:
+            self.refused += 1
+        self._log(f"ack {trial_id} {verdict}")
+        return True
+
+    def close(self) -> None:
+        if self._ledger is not None:
+            for tid in self._pending:
+                self._log(f"unacknowledged {tid}")
+            self._ledger.close()
+            self._ledger = None
+
+
+def read_ledger(path) -> dict[str, list[str]]:
+    """A simulator's ledger file as ``{"sent": [...], "resent": [...], "ack": [...], ...}`` (trial ids)."""
+    out: dict[str, list[str]] = {"sent": [], "resent": [], "ack": [], "unacknowledged": []}
+    with open(path) as f:
+        for line in f:
+            parts = line.split()
+            if len(parts) >= 2:
+                out.setdefault(parts[0], []).append(parts[1])
+    return out
+
+
+__all__ = ["EpisodeSource", "Outbox", "read_ledger"]

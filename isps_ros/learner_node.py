@@ -81,6 +81,10 @@ class LearnerNode(Node):
                                                    wire.PROGRESS_TOPIC, wire.qos_profile(wire.PROGRESS_TOPIC))
         self._pub_refused = self.create_publisher(wire.message_class(wire.TOPIC_TYPES[wire.REFUSED_TOPIC]),
                                                   wire.REFUSED_TOPIC, wire.qos_profile(wire.REFUSED_TOPIC))
+        self._pub_ack = self.create_publisher(wire.message_class(wire.TOPIC_TYPES[wire.ACK_TOPIC]),
+                                              wire.ACK_TOPIC, wire.qos_profile(wire.ACK_TOPIC))
+        #: resent trials that were already recorded (acknowledged again, not refused)
+        self.resends = 0
         self._sub_trial = self.create_subscription(
             wire.message_class(wire.TOPIC_TYPES[wire.TRIAL_TOPIC]), wire.TRIAL_TOPIC, self._on_trial,
             wire.qos_profile(wire.TRIAL_TOPIC), raw=True)
@@ -186,6 +190,13 @@ class LearnerNode(Node):
                                    f"(first: {bad[0]}); refusing to resume without them")
             if not c.complete:
                 self.get_logger().warning(f"replay {c.message}")
+                if self.run.repair_replay:
+                    try:
+                        r = bagmod.repair_bag(path)
+                        c = bagmod.read_bag(path)
+                    except (bagmod.BagError, OSError) as exc:
+                        raise StartupError(f"replay bag {path!r} could not be repaired: {exc}") from None
+                    self.get_logger().info(f"replay bag repaired: {r.message}")
             contents.append(c)
         if not contents:
             return contents
@@ -234,13 +245,19 @@ class LearnerNode(Node):
             return
         try:
             trial = wire.decode_trial(raw, self.session.validator)
-            self.session.check(trial)
+            new = self.session.check(trial)
         except wire.WireError as err:
             self._refuse(raw, err)
+            return
+        if not new:  # sent again by a simulator that missed our acknowledgement: already durable
+            self.resends += 1
+            self.get_logger().info(f"trial {trial.trial_id} resent: already recorded; acknowledged again")
+            self._ack(trial.trial_id, wire.ACK_RECORDED, raw)
             return
         # durable first: a trial is in the bag before it is in memory, so memory <= bag always
         self.bag.write_trial(raw)
         out = self.session.add(trial)  # cannot refuse: session.check passed
+        self._ack(trial.trial_id, wire.ACK_ACCEPTED, raw)
         n_pol = self.session.received(trial.policy_id)
         cur = self.session.current
         late = " (late: after the final policy)" if self._draining else ""
@@ -260,6 +277,14 @@ class LearnerNode(Node):
         msg = wire.refused_to_msg(refused, self.session.validator.limits)
         self._pub_refused.publish(msg)
         self.bag.write(wire.REFUSED_TOPIC, msg)
+        tid = wire.trial_id_of(raw) if sender else ""
+        if tid:  # a final answer: the sender stops resending it
+            self._ack(tid, wire.ACK_REFUSED_PREFIX + err.kind, raw)
+
+    def _ack(self, trial_id: str, verdict: str, raw: bytes) -> None:
+        """Tell the simulators the verdict on a trial (after it is durable, for accepted ones)."""
+        self._pub_ack.publish(wire.encode_ack([(trial_id, verdict, wire.message_digest(raw))], self.run.testbed,
+                                              self._stamp()))
 
     def _handle(self, out: Outcome) -> None:
         for p in out.announcements:

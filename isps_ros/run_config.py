@@ -50,6 +50,8 @@ class RunConfig:
     drain_timeout: float = 1.0
     #: largest serialized trial message accepted, in bytes (a longer one is refused as too_large unread)
     max_trial_bytes: int = 64 * 1024 * 1024
+    #: repair cut-off replay bags in place before resuming (isps bag repair; the original is kept as <bag>.cut)
+    repair_replay: bool = False
 
     def __post_init__(self):
         if self.testbed not in TESTBEDS:

@@ -311,9 +311,35 @@ class LearnerSession:
             return Outcome(done=True)
         return self._finish()
 
-    def check(self, trial: Trial) -> None:
-        """Raise the WireError :meth:`add` would raise, changing nothing (``wire.check_new``)."""
-        wire.check_new(self.memory, trial)
+    def check(self, trial: Trial) -> bool:
+        """Raise the WireError :meth:`add` would raise, changing nothing (``wire.check_new``).
+
+        Returns
+        -------
+        bool
+            True for a new trial; False for a **resend**: a trial whose id is in memory
+            with bitwise the same content (a simulator that got no acknowledgement sends
+            it again).  A resend is already durable: acknowledge it, do not add or refuse it.
+
+        Raises
+        ------
+        wire.WireError
+            ``duplicate`` for a known id with other content, ``memory``.
+        """
+        try:
+            wire.check_new(self.memory, trial)
+        except wire.WireError as err:
+            if err.kind == "duplicate" and self.is_resend(trial):
+                return False
+            raise
+        return True
+
+    def is_resend(self, trial: Trial) -> bool:
+        """The memory holds a trial with this id and bitwise the same theta, table and seed."""
+        if trial.trial_id not in self.memory:
+            return False
+        old = next(t for t in reversed(self.memory.trials) if t.trial_id == trial.trial_id)
+        return same_trial(old, trial)
 
     def add(self, trial: Trial) -> Outcome:
         """Add a validated trial (``wire.decode_trial(raw, session.validator)``).
@@ -425,4 +451,12 @@ class LearnerSession:
         }
 
 
-__all__ = ["LearnerSession", "IterationReport", "Outcome"]
+def same_trial(a: Trial, b: Trial) -> bool:
+    """Same id, policy, testbed, seed and bitwise the same arrays."""
+    return (a.trial_id == b.trial_id and a.policy_id == b.policy_id and a.testbed == b.testbed
+            and a.seed == b.seed and all(
+                getattr(a, n).shape == getattr(b, n).shape and getattr(a, n).tobytes() == getattr(b, n).tobytes()
+                for n in ("theta", "states", "actions", "rewards", "log_probs")))
+
+
+__all__ = ["LearnerSession", "IterationReport", "Outcome", "same_trial"]

@@ -58,6 +58,8 @@ POLICY_TOPIC = "/isps/policy"
 PROGRESS_TOPIC = "/isps/progress"
 #: topic of refused messages (raw bytes + reason), recorded for post-mortems
 REFUSED_TOPIC = "/isps/refused"
+#: topic of acknowledgements, learner -> simulators: the verdict on each trial id received
+ACK_TOPIC = "/isps/ack"
 
 #: ROS type name of each topic (``pkg/msg/Type``)
 TOPIC_TYPES: dict[str, str] = {
@@ -65,7 +67,11 @@ TOPIC_TYPES: dict[str, str] = {
     POLICY_TOPIC: "std_msgs/msg/Float64MultiArray",
     PROGRESS_TOPIC: "diagnostic_msgs/msg/DiagnosticArray",
     REFUSED_TOPIC: "std_msgs/msg/UInt8MultiArray",
+    ACK_TOPIC: "diagnostic_msgs/msg/DiagnosticArray",
 }
+
+#: topics the learner records in its bag (acknowledgements are not: the bag's trials are the truth)
+RECORDED_TOPICS = (TRIAL_TOPIC, POLICY_TOPIC, PROGRESS_TOPIC, REFUSED_TOPIC)
 
 #: QoS of each topic as plain values (history is always KEEP_LAST).
 #: The policy is state ("latched"): RELIABLE + TRANSIENT_LOCAL, depth 1, on both ends.
@@ -75,6 +81,7 @@ TOPIC_QOS: dict[str, dict[str, Any]] = {
     POLICY_TOPIC: {"reliability": "reliable", "durability": "transient_local", "depth": 1},
     PROGRESS_TOPIC: {"reliability": "reliable", "durability": "volatile", "depth": 10},
     REFUSED_TOPIC: {"reliability": "reliable", "durability": "volatile", "depth": 100},
+    ACK_TOPIC: {"reliability": "reliable", "durability": "volatile", "depth": 1000},
 }
 
 #: format tags carried in every message (bump the number on any layout change)
@@ -82,6 +89,7 @@ TRIAL_FORMAT = "isps_trial/1"
 POLICY_FORMAT = "isps_policy/1"
 PROGRESS_FORMAT = "isps_progress/1"
 REFUSED_FORMAT = "isps_refused/1"
+ACK_FORMAT = "isps_ack/1"
 
 #: label of the step dimension of a trial message
 STEP_LABEL = "step"
@@ -1093,6 +1101,117 @@ def decode_refused(msg) -> Refused:
                    meta.get("reason", ""), meta.get("sender", ""), int(n) if n.isdigit() else len(raw))
 
 
+# --------------------------------------------------------------------------------------
+# Acknowledgement message (diagnostic_msgs/DiagnosticArray)
+# --------------------------------------------------------------------------------------
+
+#: name of the DiagnosticStatus of an acknowledgement
+ACK_NAME = "isps/ack"
+#: verdicts: durable in the bag now; already in the bag (a resend); refused (``refused:<kind>``)
+ACK_ACCEPTED = "accepted"
+ACK_RECORDED = "already_recorded"
+ACK_REFUSED_PREFIX = "refused:"
+
+
+def ack_verdict_ok(verdict: str) -> bool:
+    """True for a verdict meaning "durable in the learner's bag" (accepted or already recorded)."""
+    return verdict in (ACK_ACCEPTED, ACK_RECORDED)
+
+
+def message_digest(raw: bytes) -> str:
+    """16 hex digits (BLAKE2b, 8 bytes) of a serialized message: ties an acknowledgement to its content."""
+    import hashlib
+
+    return hashlib.blake2b(bytes(raw), digest_size=8).hexdigest()
+
+
+_DIGEST_RE = re.compile(r"^[0-9a-f]{16}$")
+
+
+def encode_ack(verdicts: Sequence[tuple], testbed: str, stamp: tuple[int, int] | None = None):
+    """A ``/isps/ack`` message: the learner's verdict on each listed trial id.
+
+    Parameters
+    ----------
+    verdicts : sequence of (trial_id, verdict) or (trial_id, verdict, digest)
+        ``verdict`` is :data:`ACK_ACCEPTED`, :data:`ACK_RECORDED` or ``"refused:<kind>"``
+        (a kind of :data:`REFUSAL_KINDS`); ``digest`` is :func:`message_digest` of the
+        bytes the learner received for that id (empty: unknown).
+    testbed : str
+    stamp : (sec, nanosec) or None
+    """
+    from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
+
+    arr = DiagnosticArray()
+    if stamp is not None:
+        arr.header.stamp.sec, arr.header.stamp.nanosec = int(stamp[0]), int(stamp[1])
+    kv = [KeyValue(key="format", value=ACK_FORMAT), KeyValue(key="testbed", value=testbed)]
+    for v in verdicts:
+        tid, verdict = v[0], v[1]
+        digest = v[2] if len(v) > 2 else ""
+        kv.append(KeyValue(key=str(tid), value=f"{verdict} {digest}" if digest else str(verdict)))
+    arr.status = [DiagnosticStatus(level=bytes([0]), name=ACK_NAME, message=f"{len(verdicts)} trials",
+                                   hardware_id=testbed, values=kv)]
+    return arr
+
+
+def decode_ack(msg, limits: WireLimits = DEFAULT_LIMITS) -> list[tuple[str, str, str]]:
+    """The (trial_id, verdict, digest) triples of a ``/isps/ack`` message (object or CDR bytes).
+
+    ``digest`` is ``""`` when the learner sent none.
+
+    Raises
+    ------
+    WireError
+        ``decode`` (not a DiagnosticArray), ``too_large`` (more than
+        ``limits.max_dims * 1024`` entries), ``metadata`` (no ``isps/ack`` status, a
+        malformed trial id, verdict or digest), ``format`` (another protocol version).
+    """
+    if isinstance(msg, (bytes, bytearray, memoryview)):
+        msg = deserialize(msg, TOPIC_TYPES[ACK_TOPIC])
+    for st in msg.status:
+        if st.name != ACK_NAME:
+            continue
+        values = list(st.values)
+        if len(values) > limits.max_dims * 1024 + 2:
+            raise WireError("too_large", f"ack: {len(values)} entries, limit {limits.max_dims * 1024 + 2}")
+        if not values or values[0].key != "format" or values[0].value != ACK_FORMAT:
+            got = values[0].value if values and values[0].key == "format" else None
+            raise WireError("format", f"ack: format {str(got)[:60]!r}, expected {ACK_FORMAT!r}")
+        out = []
+        for kv in values[1:]:
+            if kv.key == "testbed":
+                continue
+            if not _TRIAL_ID_RE.match(kv.key):
+                raise WireError("metadata", f"ack: {kv.key[:60]!r} is not a trial id")
+            verdict, _, digest = kv.value.partition(" ")
+            if not (ack_verdict_ok(verdict) or (verdict.startswith(ACK_REFUSED_PREFIX)
+                                                and verdict[len(ACK_REFUSED_PREFIX):] in REFUSAL_KINDS)):
+                raise WireError("metadata", f"ack: verdict {verdict[:60]!r} for {kv.key} is unknown")
+            if digest and not _DIGEST_RE.match(digest):
+                raise WireError("metadata", f"ack: digest {digest[:60]!r} for {kv.key} is not 16 hex digits")
+            out.append((kv.key, verdict, digest))
+        return out
+    raise WireError("metadata", f"ack: no DiagnosticStatus named {ACK_NAME!r}")
+
+
+def trial_id_of(raw_or_msg) -> str:
+    """Best-effort trial id of a (possibly invalid) trial message, ``""`` if none is readable.
+
+    Used to tell a simulator its trial was refused; never raises.
+    """
+    try:
+        if isinstance(raw_or_msg, (bytes, bytearray, memoryview)):
+            raw_or_msg = deserialize(raw_or_msg, TOPIC_TYPES[TRIAL_TOPIC])
+        for d in raw_or_msg.layout.dim:
+            if d.label.startswith("trial_id="):
+                t = d.label[len("trial_id="):]
+                return t if _TRIAL_ID_RE.match(t) else ""
+    except Exception:  # noqa: BLE001 - a helper for replies must never raise
+        pass
+    return ""
+
+
 def sender_of(raw_or_msg) -> str:
     """Best-effort sender name of a (possibly invalid) trial message, for log lines; ``""`` if unknown."""
     try:
@@ -1117,4 +1236,6 @@ __all__ = [
     "PolicyAnnouncement", "policy_to_wire", "policy_to_msg", "parse_policy", "decode_policy",
     "encode_progress", "decode_progress", "PROGRESS_NAME",
     "Refused", "refused_to_wire", "refused_to_msg", "refused_from_error", "decode_refused", "sender_of",
+    "ACK_TOPIC", "ACK_FORMAT", "ACK_NAME", "ACK_ACCEPTED", "ACK_RECORDED", "ACK_REFUSED_PREFIX", "RECORDED_TOPICS",
+    "ack_verdict_ok", "encode_ack", "decode_ack", "trial_id_of", "message_digest",
 ]

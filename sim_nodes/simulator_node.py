@@ -21,9 +21,18 @@ incarnation : int
     :class:`isps_ros.episodes.EpisodeSource`).  Restarted without it, the first
     trial ids it sends for a policy its previous life ran are refused as duplicates
     (never counted twice), and it resumes after the learner's next re-request.
+outbox_size : int
+    Most trials kept unacknowledged (default 100).  When that many are waiting
+    for the learner's ``/isps/ack`` the simulator starts no new episode and keeps
+    resending; no trial is dropped (:class:`isps_ros.episodes.Outbox`).
+ack_timeout : float
+    Seconds without an acknowledgement before a trial is sent again (default 5).
+ledger : str
+    Optional file: one line per ``sent``/``resent``/``ack`` event (default: none).
 
-Every trial published is logged (``sent trial <id>``) and the total is printed
-at exit (``sent <n> trials``): the ledger a post-mortem compares with the bag.
+Every trial published is logged (``sent trial <id>``; a resend ``re-published
+trial <id>``) and the totals are printed at exit (``sent <n> trials, <a>
+acknowledged, <u> unacknowledged``): the ledger a post-mortem compares with the bag.
 
 Episodes run on a worker thread, so the subscription keeps receiving policy
 updates while an episode runs; the decision logic (which policy, how many
@@ -40,7 +49,7 @@ from rclpy.executors import ExternalShutdownException
 from rclpy.node import Node
 
 from isps_ros import wire
-from isps_ros.episodes import EpisodeSource
+from isps_ros.episodes import EpisodeSource, Outbox
 
 
 class StartupError(Exception):
@@ -73,6 +82,13 @@ class SimulatorNode(Node):
             self.declare_parameter("incarnation", 0, ParameterDescriptor(
                 description="0 on first start; 1, 2, ... when restarted during a run (sender <name>.r<k>)",
                 read_only=True))
+            self.declare_parameter("outbox_size", 100, ParameterDescriptor(
+                description="most unacknowledged trials kept; when full no new episode starts", read_only=True))
+            self.declare_parameter("ack_timeout", 5.0, ParameterDescriptor(
+                description="seconds without an acknowledgement before a trial is sent again",
+                read_only=True, dynamic_typing=True))
+            self.declare_parameter("ledger", "", ParameterDescriptor(
+                description="file for one line per sent/resent/ack event ('' = none)", read_only=True))
         except Exception as exc:  # InvalidParameterValueException / InvalidParameterTypeException
             raise StartupError(str(exc)) from None
         name = self.get_parameter("name").value
@@ -80,8 +96,13 @@ class SimulatorNode(Node):
         self.source = EpisodeSource(testbed, name, self.get_parameter("seed").value,
                                     self.get_parameter("incarnation").value)
         name = self.source.name
-        #: trials published so far
+        self.outbox = Outbox(self.get_parameter("outbox_size").value,
+                             float(self.get_parameter("ack_timeout").value),
+                             self.get_parameter("ledger").value or None)
+        #: trials published so far (first sends)
         self.published = 0
+        self._matched = False
+        self._full_warned = False
         self._lock = threading.Lock()
         self._wake = threading.Event()
         self._stop = threading.Event()
@@ -90,6 +111,9 @@ class SimulatorNode(Node):
         self._sub = self.create_subscription(
             wire.message_class(wire.TOPIC_TYPES[wire.POLICY_TOPIC]), wire.POLICY_TOPIC, self._on_policy,
             wire.qos_profile(wire.POLICY_TOPIC))
+        self._sub_ack = self.create_subscription(
+            wire.message_class(wire.TOPIC_TYPES[wire.ACK_TOPIC]), wire.ACK_TOPIC, self._on_ack,
+            wire.qos_profile(wire.ACK_TOPIC))
         self._worker = threading.Thread(target=self._work, name=f"{name}-episodes", daemon=True)
         self._started = True
         self._worker.start()
@@ -114,6 +138,15 @@ class SimulatorNode(Node):
                 if isinstance(p.value, bool) or not isinstance(p.value, int) or p.value < 0:
                     return SetParametersResult(successful=False,
                                                reason=f"parameter incarnation must be an integer >= 0, got {p.value!r}")
+            elif p.name == "outbox_size":
+                if isinstance(p.value, bool) or not isinstance(p.value, int) or p.value < 1:
+                    return SetParametersResult(successful=False,
+                                               reason=f"parameter outbox_size must be an integer >= 1, got {p.value!r}")
+            elif p.name == "ack_timeout":
+                v = p.value
+                if isinstance(v, bool) or not isinstance(v, (int, float)) or not 0 < v < 1e6:
+                    return SetParametersResult(successful=False,
+                                               reason=f"parameter ack_timeout must be seconds > 0, got {v!r}")
             elif p.name == "episode_delay":
                 v = p.value
                 if isinstance(v, bool) or not isinstance(v, (int, float)) or not 0 <= v < 1e6:
@@ -142,34 +175,76 @@ class SimulatorNode(Node):
                                       f"{p.trials_wanted} received): running {wanted} more")
         self._wake.set()
 
+    def _on_ack(self, msg) -> None:
+        try:
+            verdicts = wire.decode_ack(msg)
+        except wire.WireError as err:
+            self.get_logger().warning(f"ignored ack message: {err}")
+            return
+        mine = []
+        with self._lock:
+            for tid, verdict, digest in verdicts:
+                if self.outbox.ack(tid, verdict, digest):
+                    mine.append((tid, verdict))
+        for tid, verdict in mine:
+            if not wire.ack_verdict_ok(verdict):
+                self.get_logger().warning(f"the learner refused trial {tid} ({verdict}); not sending it again")
+        if mine:
+            self._wake.set()
+
+    def _send_due(self) -> bool:
+        """Publish every outbox trial that is due; False if the context is shutting down."""
+        with self._lock:
+            due = self.outbox.due()
+        for tid, msg, first in due:
+            try:
+                self._pub.publish(msg)
+            except Exception:  # noqa: BLE001 - the context is shutting down
+                return False
+            if first:
+                self.published += 1
+                self.get_logger().info(f"sent trial {tid}")
+            else:
+                self.get_logger().info(f"re-published trial {tid} (no acknowledgement in "
+                                       f"{self.outbox.ack_timeout:g} s)")
+        return True
+
     def _work(self) -> None:
         while not self._stop.is_set():
             self._wake.clear()
+            # hold finished trials while no learner is matched (e.g. it is restarting); when one
+            # appears again, send every unacknowledged trial at once
+            matched = self._pub.get_subscription_count() >= 1
+            if matched != self._matched:
+                if matched and self.published:
+                    with self._lock:
+                        self.outbox.resend_all()
+                elif not matched and len(self.outbox):
+                    self.get_logger().warning(f"no learner subscribed to {wire.TRIAL_TOPIC}; holding "
+                                              f"{len(self.outbox)} unacknowledged trials")
+                self._matched = matched
+            if not matched:
+                self._stop.wait(0.1)
+                continue
+            if not self._send_due():
+                return
             with self._lock:
-                wanted = self.source.episodes_wanted()
+                full = self.outbox.full
+                wanted = 0 if full else self.source.episodes_wanted()
                 trials = self.source.run_episodes(1) if wanted else []
+                wait = self.outbox.next_due_in()
+            if full and not self._full_warned:
+                self.get_logger().warning(f"outbox full ({self.outbox.capacity} unacknowledged trials): no new "
+                                          "episode until the learner acknowledges")
+            self._full_warned = full
             if not trials:
-                self._wake.wait(1.0)
+                self._wake.wait(1.0 if wait is None else min(1.0, max(0.01, wait)))
                 continue
             if self.episode_delay > 0 and self._stop.wait(self.episode_delay):
                 return
             msg = self.source.to_msg(trials[0])
-            # hold a finished trial while no learner is matched (e.g. it is restarting)
-            waited = 0.0
-            while self._pub.get_subscription_count() < 1 and not self._stop.is_set():
-                if waited == 0.0:
-                    self.get_logger().warning(f"no learner subscribed to {wire.TRIAL_TOPIC}; holding trial "
-                                              f"{trials[0].trial_id}")
-                waited += 0.1
-                self._stop.wait(0.1)
-            if self._stop.is_set():
-                return
-            try:
-                self._pub.publish(msg)
-            except Exception:  # noqa: BLE001 - the context is shutting down
-                return
-            self.published += 1
-            self.get_logger().info(f"sent trial {trials[0].trial_id}")
+            with self._lock:
+                self.outbox.add(trials[0].trial_id, msg, wire.message_digest(wire.serialize(msg)))
 
     def destroy_node(self):
         self._stop.set()
@@ -195,6 +270,9 @@ def main(testbed: str, args=None) -> int:
     finally:
         if node is not None:
             node.destroy_node()
-            print(f"[{node.source.name}] sent {node.published} trials", flush=True)
+            ob = node.outbox
+            print(f"[{node.source.name}] sent {node.published} trials, {ob.acked} acknowledged, "
+                  f"{ob.refused} refused, {len(ob)} unacknowledged, {ob.resends} resends", flush=True)
+            ob.close()
         rclpy.try_shutdown()
     return status

@@ -72,8 +72,8 @@ def test_rosbags_reads_the_bag(tmp_path):
     trials = write_bag(path)
     with AnyReader([path]) as reader:
         topics = {c.topic: c for c in reader.connections}
-        assert set(topics) == set(wire.TOPIC_TYPES)
-        assert {t: c.msgtype for t, c in topics.items()} == wire.TOPIC_TYPES
+        assert set(topics) == set(wire.RECORDED_TOPICS)
+        assert {t: c.msgtype for t, c in topics.items()} == {t: wire.TOPIC_TYPES[t] for t in wire.RECORDED_TOPICS}
         assert reader.message_count == 8 + 3
         assert topics[wire.TRIAL_TOPIC].msgcount == 8
         qos = topics[wire.POLICY_TOPIC].ext.offered_qos_profiles[0]
@@ -278,3 +278,98 @@ def test_kill_9_loses_no_written_trial(tmp_path):
     assert not res.complete
     assert ids[: len(reported)] == reported  # every trial reported written is there, in order
     assert res.n_recovered in (len(reported), len(reported) + 1)  # at most one written but not yet reported
+
+
+# --------------------------------------------------------------------------------------
+# repair (issue 13): a cut-off bag rewritten as a complete MCAP
+# --------------------------------------------------------------------------------------
+
+
+def _open_with_rosbags_and_mcap(path):
+    """Trial ids read by rosbags and by the mcap library (summary required), in order."""
+    from mcap.reader import make_reader
+    from mcap_ros2.decoder import DecoderFactory
+    from rosbags.highlevel import AnyReader
+
+    with AnyReader([path]) as reader:
+        con = [c for c in reader.connections if c.topic == wire.TRIAL_TOPIC]
+        by_rosbags = [wire.decode_trial(wire.from_multi_array(reader.deserialize(raw, c.msgtype))).trial_id
+                      for c, _, raw in reader.messages(connections=con)]
+    with open(path, "rb") as f:
+        r = make_reader(f, decoder_factories=[DecoderFactory()])
+        summary = r.get_summary()
+        assert summary is not None and summary.statistics is not None
+        by_mcap = [wire.decode_trial(wire.from_multi_array(m)).trial_id
+                   for _, _, _, m in r.iter_decoded_messages(topics=[wire.TRIAL_TOPIC])]
+        n_stat = summary.statistics.channel_message_counts.get(
+            next(c.id for c in summary.channels.values() if c.topic == wire.TRIAL_TOPIC), 0)
+    assert n_stat == len(by_mcap)
+    return by_rosbags, by_mcap
+
+
+def test_repaired_bag_opens_in_rosbags_and_mcap_with_every_complete_trial(tmp_path):
+    from rosbags.highlevel import AnyReader
+
+    full = tmp_path / "full.mcap"
+    trials = write_bag(full, 8)
+    data = full.read_bytes()
+    ends = _trial_chunk_ends(full)
+    cuts = sorted({ends[0] - 1, ends[0], ends[2] + 7, ends[5] - 3, ends[7], len(data) - 1,
+                   *np.linspace(ends[0] + 10, len(data) - 2, 6).astype(int).tolist()})
+    for cut in cuts:
+        src = tmp_path / f"cut{cut}.mcap"
+        src.write_bytes(data[:cut])
+        with pytest.raises(Exception):  # what the issue saw: rosbags refuses a cut-off bag
+            with AnyReader([src]) as reader:
+                list(reader.messages())
+        expected = sum(e <= cut for e in ends)
+        out = tmp_path / f"fixed{cut}.mcap"
+        r = bag.repair_bag(src, out)
+        assert r.output == out and r.n_trials == expected and not r.was_complete and not r.corrupt, cut
+        assert f"{expected} trial messages" in r.message and "cut off" in r.message
+        c = bag.read_bag(out)
+        assert c.complete and len(c.trials) == expected, cut
+        assert all(same_trial(a, b) for a, b in zip(trials, c.trials))
+        assert [p.request_seq for p in c.policies] == [p.request_seq for p in bag.read_bag(src).policies]
+        ids = [t.trial_id for t in trials[:expected]]
+        assert _open_with_rosbags_and_mcap(out) == (ids, ids), cut
+        assert src.read_bytes() == data[:cut]  # the source is never modified
+        with pytest.raises(bag.BagError, match="already exists"):
+            bag.repair_bag(src, out)
+    meta = bag.scan_mcap(out).metadata["isps"]
+    assert meta["repaired_from"] == src.name and meta["testbed"] == "lqr"
+    assert meta["created_ns"] == bag.scan_mcap(full).metadata["isps"]["created_ns"]
+
+
+def test_repair_in_place_keeps_the_original_and_cli(tmp_path):
+    full = tmp_path / "full.mcap"
+    trials = write_bag(full, 6)
+    ends = _trial_chunk_ends(full)
+    cut = full.read_bytes()[: ends[3] + 11]
+    src = tmp_path / "run.mcap"
+    src.write_bytes(cut)
+    r = subprocess.run([sys.executable, "-m", "isps_ros.cli", "bag", "repair", str(src)],
+                       capture_output=True, text=True, timeout=60)
+    assert r.returncode == 0, r.stderr
+    assert "wrote" in r.stdout and "run.mcap.cut" in r.stdout
+    assert (tmp_path / "run.mcap.cut").read_bytes() == cut
+    c = bag.read_bag(src)
+    assert c.complete and [t.trial_id for t in c.trials] == [t.trial_id for t in trials[:4]]
+    # a complete bag: nothing to do, nothing touched
+    r = subprocess.run([sys.executable, "-m", "isps_ros.cli", "bag", "repair", str(src)],
+                       capture_output=True, text=True, timeout=60)
+    assert r.returncode == 0 and "nothing to repair" in r.stdout
+    assert not (tmp_path / "run.mcap.cut.1").exists()
+    r = subprocess.run([sys.executable, "-m", "isps_ros.cli", "bag", "info", str(tmp_path / "run.mcap.cut")],
+                       capture_output=True, text=True, timeout=60)
+    assert r.returncode == 1 and "recovered 4 trials" in r.stdout
+    # a corrupt bag: the readable part is written, exit status 1 says trials may be missing
+    bad = bytearray(full.read_bytes())
+    bad[ends[2] - 30] ^= 0xFF  # inside trial 2's chunk payload
+    (tmp_path / "bad.mcap").write_bytes(bytes(bad))
+    r = subprocess.run([sys.executable, "-m", "isps_ros.cli", "bag", "repair", str(tmp_path / "bad.mcap"),
+                        str(tmp_path / "bad_fixed.mcap")], capture_output=True, text=True, timeout=60)
+    assert r.returncode == 1 and "corrupt" in r.stdout, r.stdout + r.stderr
+    r = subprocess.run([sys.executable, "-m", "isps_ros.cli", "bag", "repair", str(tmp_path / "missing.mcap")],
+                       capture_output=True, text=True, timeout=60)
+    assert r.returncode == 2 and "does not exist" in r.stderr

@@ -167,7 +167,11 @@ def test_malformed_duplicate_and_rerequest(tmp_path, env):
         bad_layout = Float64MultiArray(data=[1.0, 2.0, 3.0])
         tampered = src.to_msg(good[1])
         tampered.data[-1] += 0.5  # last logp off
-        for msg in (bad_layout, src.to_msg(good[0]), src.to_msg(good[0]), tampered,
+        same_id = src.to_msg(good[1])  # another trial under good[0]'s id: a duplicate, not a resend
+        for d in same_id.layout.dim:
+            if d.label.startswith("trial_id="):
+                d.label = f"trial_id={good[0].trial_id}"
+        for msg in (bad_layout, src.to_msg(good[0]), same_id, tampered,
                     src.to_msg(good[1]), src.to_msg(good[2])):
             pub.publish(msg)
             time.sleep(0.05)

@@ -411,8 +411,11 @@ def test_bad_trials_refused_one_line_each_memory_unchanged(tmp_path, env):
 
     from isps_ros.episodes import EpisodeSource
 
+    from diagnostic_msgs.msg import DiagnosticArray
+
     bag = tmp_path / "bad.mcap"
     max_bytes = 200_000
+    acks = []
     learner = Node("learner", {"testbed": "lqr", "iterations": 1, "trials_per_iteration": 3, "bag": str(bag),
                                "request_timeout": 30.0, "drain_timeout": 0.5, "max_trial_bytes": max_bytes},
                    env, tmp_path / "learner.log")
@@ -427,6 +430,8 @@ def test_bad_trials_refused_one_line_each_memory_unchanged(tmp_path, env):
                                  wire.qos_profile(wire.POLICY_TOPIC))
         node.create_subscription(UInt8MultiArray, wire.REFUSED_TOPIC,
                                  lambda m: live_refused.append(wire.decode_refused(m)), wire.qos_profile(wire.REFUSED_TOPIC))
+        node.create_subscription(DiagnosticArray, wire.ACK_TOPIC, lambda m: acks.extend(wire.decode_ack(m)),
+                                 wire.qos_profile(wire.ACK_TOPIC))
         pub = node.create_publisher(Float64MultiArray, wire.TRIAL_TOPIC, wire.qos_profile(wire.TRIAL_TOPIC))
         ex = SingleThreadedExecutor(context=ctx)
         ex.add_node(node)
@@ -468,7 +473,8 @@ def test_bad_trials_refused_one_line_each_memory_unchanged(tmp_path, env):
             (huge, "too_large"),
             (absurd_dims, "too_large"),
             (fresh(0), None),
-            (fresh(0), "duplicate"),
+            (fresh(0), None),  # a resend (same id, same bytes): acknowledged again, not refused
+            (_set_label(fresh(1), "trial_id", good[0].trial_id), "duplicate"),  # same id, other content
             (fresh(1), None),
             (fresh(2), None),
         ]
@@ -507,6 +513,18 @@ def test_bad_trials_refused_one_line_each_memory_unchanged(tmp_path, env):
     assert big.raw_bytes > max_bytes and len(big.raw) == wire.DEFAULT_LIMITS.max_refused_too_large
     assert c.refused[6].message().data[-1] == bad_logp.data[-1]  # the exact bytes that arrived
     assert [r.kind for r in live_refused] == expected
+    # the acknowledgements: accepted once durable, the resend acknowledged again (not refused), every
+    # refusal with a readable trial id answered with its kind, each tied to the bytes received
+    verdicts = [(t, v) for t, v, _ in acks]
+    ids = [t.trial_id for t in good]
+    assert verdicts.count((ids[0], wire.ACK_ACCEPTED)) == 1 and (ids[0], wire.ACK_RECORDED) in verdicts
+    assert {(i, wire.ACK_ACCEPTED) for i in ids} <= set(verdicts)
+    assert (ids[0], "refused:duplicate") in verdicts and (ids[0], "refused:non_finite") in verdicts
+    digests = {(t, v): d for t, v, d in acks}
+    assert digests[(ids[0], wire.ACK_RECORDED)] == digests[(ids[0], wire.ACK_ACCEPTED)] \
+        == wire.message_digest(wire.serialize(fresh(0)))
+    assert digests[(ids[0], "refused:duplicate")] != digests[(ids[0], wire.ACK_ACCEPTED)]
+    assert "resent: already recorded; acknowledged again" in out
 
 
 # --------------------------------------------------------------------------------------

@@ -1,0 +1,145 @@
+"""Issue 13: acknowledged delivery end to end, over DDS with real node processes.
+
+The learner is killed with ``kill -9`` at several points while simulators keep
+running episodes; each restart resumes from the previous learner's bag.  The
+simulators keep every trial until the learner's ``/isps/ack`` says it is durable,
+and send it again to the restarted learner.  Nothing may be lost or doubled:
+every trial id any simulator sent is in the final bag exactly once, and the
+learner's memory equals its bag's trials at every restart.
+
+Isolation as in test_reliability.py (own ROS_DOMAIN_ID, localhost discovery, every
+process bounded and killed in ``finally``).
+"""
+import itertools
+import json
+import os
+import re
+
+import pytest
+
+from isps_ros import bag as bagmod
+from isps_ros import launch, wire
+from isps_ros.episodes import Outbox, read_ledger
+from test_reliability import Node, n_bag_trials, recorded_trial_ids, same_trial, wait_for
+
+pytestmark = pytest.mark.ros
+_counter = itertools.count()
+
+
+@pytest.fixture
+def env():
+    domain = (os.getpid() * 13 + next(_counter) * 19 + 7) % 100 + 101
+    return launch.ros_env(domain)
+
+
+def test_outbox_keeps_until_acknowledged_and_is_bounded():
+    """Pure: due at once, again after ack_timeout (and at once after resend_all), gone on a verdict whose
+    digest matches; full at capacity; a verdict about other bytes under the same id is ignored."""
+    now = [0.0]
+    ob = Outbox(capacity=2, ack_timeout=1.0, clock=lambda: now[0])
+    ob.add("s/p0/0", "m0", "d0")
+    assert ob.due() == [("s/p0/0", "m0", True)] and ob.due() == []
+    now[0] = 0.3
+    ob.add("s/p0/1", "m1", "d1")
+    assert ob.full and len(ob) == 2
+    with pytest.raises(ValueError):
+        ob.add("s/p0/1", "m1", "d1")
+    assert ob.due() == [("s/p0/1", "m1", True)]
+    now[0] = 0.5
+    assert ob.due() == [] and ob.next_due_in() == pytest.approx(0.5)
+    now[0] = 1.0
+    assert [e[0] for e in ob.due()] == ["s/p0/0"] and ob.resends == 1
+    ob.resend_all()
+    assert [e[0] for e in ob.due()] == ["s/p0/0", "s/p0/1"] and ob.resends == 3
+    now[0] = 2.9  # s/p0/0 was sent 3 times: next wait 4 x ack_timeout; s/p0/1 twice: 2 x
+    assert ob.due() == [] and ob.next_due_in() == pytest.approx(0.1)
+    now[0] = 3.0
+    assert [e[0] for e in ob.due()] == ["s/p0/1"]
+    assert not ob.ack("s/p0/0", wire.ACK_ACCEPTED, "other")  # forged/misdirected: ignored
+    assert ob.ack("s/p0/0", wire.ACK_RECORDED, "d0") and not ob.full
+    assert ob.ack("s/p0/1", "refused:logp_mismatch", "")
+    assert len(ob) == 0 and ob.acked == 1 and ob.refused == 1 and ob.next_due_in() is None
+    assert not ob.ack("s/p0/1", wire.ACK_ACCEPTED)
+    with pytest.raises(ValueError):
+        Outbox(capacity=0)
+
+
+def _sim(k, env, tmp_path, **extra):
+    params = {"name": f"sim{k}", "seed": k, "episode_delay": 0.03, "ack_timeout": 0.5,
+              "ledger": str(tmp_path / f"sim{k}.ledger"), **extra}
+    return Node("lqr_sim", params, env, tmp_path / f"sim{k}.log", node_name=f"sim{k}")
+
+
+def test_learner_kill_9_at_several_points_loses_and_doubles_nothing(tmp_path, env):
+    """Three kill -9s of the learner with two simulators running; each restart replays the previous
+    bag (the first one repaired in place, repair_replay:=true).  Every trial id any simulator sent is in
+    the final bag exactly once; each restarted learner's memory == the previous bag's trials; trials
+    in flight at a kill reached the next learner by a resend."""
+    iterations, M = 8, 6
+    common = {"testbed": "lqr", "iterations": iterations, "trials_per_iteration": M, "seed": 0,
+              "request_timeout": 5.0, "drain_timeout": 2.0}
+    kill_after = [4, 9, 8]  # trials recorded by each learner before its kill -9
+    sims = [_sim(k, env, tmp_path) for k in (1, 2)]
+    bags, logs, learners = [], [], []
+    try:
+        for i in range(len(kill_after) + 1):
+            b = tmp_path / f"run{i}.mcap"
+            params = {**common, "bag": str(b)}
+            if bags:
+                params["replay"] = [str(bags[-1])]
+                params["repair_replay"] = i == 1
+            node = Node("learner", params, env, tmp_path / f"learner{i}.log")
+            learners.append(node)
+            bags.append(b)
+            if i < len(kill_after):
+                n0 = len(bagmod.read_bag(bags[-2]).trials) if i else 0  # copied from the replay bag
+                wait_for(lambda: n_bag_trials(b) >= n0 + kill_after[i], 60, f"learner {i} recording trials")
+                assert node.proc.poll() is None, node.text()[-2000:]
+                node.kill9()
+                logs.append(node.text())
+        status = learners[-1].wait(90)
+        logs.append(learners[-1].text())
+        # the simulators finish their resends, then stop (SIGINT: exit lines, ledgers closed)
+        for s in sims:
+            s.stop()
+        sim_out = [s.text() for s in sims]
+    finally:
+        for n in learners + sims:
+            n.stop()
+    assert status == 0, logs[-1][-3000:]
+
+    final = bagmod.read_bag(bags[-1])
+    assert final.complete and not final.refused
+    ids = recorded_trial_ids(bags[-1])
+    assert len(ids) == len(set(ids)), "a trial recorded twice"
+    result = json.loads(bags[-1].with_suffix(".final.json").read_text())
+    assert result["trials"] == len(ids) >= iterations * M
+
+    # every restart: memory == the previous bag's trials (ids and arrays, in order), first in its own bag
+    for i in range(1, len(bags)):
+        prev = bagmod.read_bag(bags[i - 1])
+        assert prev.complete == (i == 1)  # run0 was repaired in place by learner 1; the others are cut
+        assert f"{len(prev.trials)} trials added to memory" in logs[i], logs[i][:2000]
+        cur = bagmod.read_bag(bags[i]).trials
+        assert all(same_trial(a, b) for a, b in zip(prev.trials, cur[: len(prev.trials)]))
+    assert (tmp_path / "run0.mcap.cut").exists() and "replay bag repaired" in logs[1]
+
+    # the simulators' ledgers: every trial sent is in the final bag exactly once, each acknowledged
+    sent, resent, acked = [], [], {}
+    for k in (1, 2):
+        led = read_ledger(tmp_path / f"sim{k}.ledger")
+        sent += led["sent"]
+        resent += led["resent"]
+        assert not led["unacknowledged"], led["unacknowledged"]
+        for line in (tmp_path / f"sim{k}.ledger").read_text().splitlines():
+            if line.startswith("ack "):
+                _, tid, verdict = line.split()
+                acked[tid] = verdict
+    assert len(sent) == len(set(sent))
+    assert sorted(sent) == sorted(ids), (set(sent) ^ set(ids))
+    assert set(acked) == set(sent) and all(wire.ack_verdict_ok(v) for v in acked.values())
+    # trials in flight at the kills were delivered by a resend, and none of those was doubled
+    assert resent and set(resent) <= set(ids)
+    for out in sim_out:
+        m = re.search(r"sent (\d+) trials, (\d+) acknowledged, 0 refused, 0 unacknowledged, (\d+) resends", out)
+        assert m and m.group(1) == m.group(2), out[-1500:]
