@@ -343,12 +343,16 @@ class LearnerNode(Node):
         if p is None:
             return
         self._publish_policy(p)
+        # the DDS view of who could answer: 0 means no simulator is discovered (yet), e.g. at start-up
+        # while discovery is still running; a dead simulator stays matched until its lease expires
+        matched = self._sub_trial.get_publisher_count()
         line = (f"no trial for policy {p.policy_id} in {waited:.1f} s; re-requested "
-                f"({p.trials_received}/{p.trials_wanted} received, request_seq {p.request_seq})")
+                f"({p.trials_received}/{p.trials_wanted} received, request_seq {p.request_seq}; "
+                f"{matched} trial publishers matched)")
         self.get_logger().warning(line)
         self._publish_progress({"iteration": self.session.iteration, "iterations": self.run.iterations,
                                 "trials": self.session.memory.n_trials, "policy_id": p.policy_id,
-                                "rerequest": True}, line, level=1)
+                                "rerequest": True, "matched_publishers": matched}, line, level=1)
         self._last_activity = time.monotonic()
 
     def destroy_node(self):

@@ -143,3 +143,41 @@ def test_learner_kill_9_at_several_points_loses_and_doubles_nothing(tmp_path, en
     for out in sim_out:
         m = re.search(r"sent (\d+) trials, (\d+) acknowledged, 0 refused, 0 unacknowledged, (\d+) resends", out)
         assert m and m.group(1) == m.group(2), out[-1500:]
+
+
+def test_rerequest_before_any_simulator_is_matched_is_harmless(tmp_path, env):
+    """Issue 13.6, the early re-request of test_simulator_killed_mid_episode: the learner's request_timeout
+    runs out while DDS discovery has not matched any simulator yet (there, Fast DDS matched the sims
+    only after ~3 s: its participant announcements come in a burst at start-up, then every 3 s, and the
+    test's timeout is 1.5 s).  Reproduced on purpose: the learner re-requests with 0 trial publishers
+    matched, a simulator that appears later gets the latched policy, and nothing is lost or doubled."""
+    bag = tmp_path / "early.mcap"
+    M = 4
+    learner = Node("learner", {"testbed": "lqr", "iterations": 2, "trials_per_iteration": M, "seed": 0,
+                               "bag": str(bag), "request_timeout": 1.0, "drain_timeout": 0.5},
+                   env, tmp_path / "learner.log")
+    sim = None
+    try:
+        def early():
+            return [p for p in bagmod.read_bag(bag).progress if p.get("rerequest")] if bag.exists() else []
+        first = wait_for(early, 30, "a re-request with no simulator running")
+        sim = _sim(1, env, tmp_path, episode_delay=0.02)
+        status = learner.wait(60)
+        out = learner.text()
+        sim.stop()
+    finally:
+        for n in (sim, learner):
+            if n is not None:
+                n.stop()
+    assert status == 0, out[-3000:]
+    assert first[0]["matched_publishers"] == 0 and first[0]["policy_id"] == "p0000"
+    assert "0 trial publishers matched" in out
+    c = bagmod.read_bag(bag)
+    ids = recorded_trial_ids(bag)
+    assert c.complete and not c.refused and len(ids) == len(set(ids))
+    led = read_ledger(tmp_path / "sim1.ledger")
+    assert sorted(led["sent"]) == sorted(ids) and not led["unacknowledged"]
+    counts = {}
+    for t in c.trials:
+        counts[t.policy_id] = counts.get(t.policy_id, 0) + 1
+    assert counts["p0000"] >= M and sum(counts.values()) >= 2 * M
