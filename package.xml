@@ -19,6 +19,7 @@
   <!-- mcap and mcap-ros2-support are installed from PyPI (see README). -->
 
   <test_depend>python3-pytest</test_depend>
+  <test_depend>python3-hypothesis</test_depend>
 
   <export>
     <build_type>ament_python</build_type>

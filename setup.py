@@ -27,7 +27,7 @@ setup(
         ],
         # colcon: the test of the ament_python layout builds the package with colcon
         "test": [
-            "pytest", "pytest-timeout", "rosbags", "matplotlib", "cma",
+            "pytest", "pytest-timeout", "rosbags", "matplotlib", "cma", "hypothesis",
             "colcon-core", "colcon-ros", "colcon-python-setup-py", "colcon-library-path",
         ],
         "comparators": ["cma"],

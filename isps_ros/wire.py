@@ -700,9 +700,15 @@ def check_log_probs(trial: Trial, policy: Policy, theta: np.ndarray, atol: float
     """
     what = what or f"trial {trial.trial_id!r}"
     try:
-        ours = np.asarray(policy.log_prob(theta, trial.states[None], trial.actions[None]))[0]
+        with np.errstate(over="ignore", invalid="ignore", divide="ignore"):
+            ours = np.asarray(policy.log_prob(theta, trial.states[None], trial.actions[None]))[0]
     except ValueError as exc:
         raise WireError("logp_mismatch", f"{what}: the learner cannot evaluate its policy on this trial ({exc})") from None
+    bad = ~np.isfinite(ours)
+    if np.any(bad):  # e.g. a huge (finite) state or action: log pi overflows to -inf, the tolerance to inf
+        t = int(np.argmax(bad))
+        raise WireError("logp_mismatch", f"{what}: step {t}: the learner's log pi is {ours[t]} (states/actions "
+                        f"out of the policy's numeric range; {int(bad.sum())} of {trial.length} steps)")
     err = np.abs(trial.log_probs - ours)
     tol = atol + rtol * np.abs(ours)
     if not np.all(err <= tol):
