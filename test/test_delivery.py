@@ -11,6 +11,7 @@ Isolation as in test_reliability.py (own ROS_DOMAIN_ID, localhost discovery, eve
 process bounded and killed in ``finally``).
 """
 import itertools
+import time
 import json
 import os
 import re
@@ -20,7 +21,7 @@ import pytest
 from isps_ros import bag as bagmod
 from isps_ros import launch, wire
 from isps_ros.episodes import Outbox, read_ledger
-from test_reliability import Node, n_bag_trials, recorded_trial_ids, same_trial, wait_for
+from test_reliability import Node, Probe, _set_label, n_bag_trials, recorded_trial_ids, same_trial, wait_for
 
 pytestmark = pytest.mark.ros
 _counter = itertools.count()
@@ -181,3 +182,120 @@ def test_rerequest_before_any_simulator_is_matched_is_harmless(tmp_path, env):
     for t in c.trials:
         counts[t.policy_id] = counts.get(t.policy_id, 0) + 1
     assert counts["p0000"] >= M and sum(counts.values()) >= 2 * M
+
+
+def test_hostile_flood_during_a_run(tmp_path, env):
+    """Issue 13.5, live: 330 malformed and hostile trial messages and 60 hostile policy messages during
+    a run with a real simulator.  The run completes with every valid trial (the simulator's and the
+    attacker's own valid ones) and every refusal recorded, each with its kind."""
+    from array import array
+
+    from std_msgs.msg import Float64MultiArray
+
+    from isps_ros.episodes import EpisodeSource
+
+    bag = tmp_path / "hostile.mcap"
+    learner = Node("learner", {"testbed": "lqr", "iterations": 4, "trials_per_iteration": 6, "seed": 0,
+                               "bag": str(bag), "request_timeout": 5.0, "drain_timeout": 1.5,
+                               "max_trial_bytes": 200_000}, env, tmp_path / "learner.log")
+    sim = _sim(1, env, tmp_path, episode_delay=0.12)
+    probe = None
+    expected = []
+    try:
+        probe = Probe(env, "attacker")
+        pub, got = probe.trial_pub, probe.policies
+        ppub = probe.node.create_publisher(Float64MultiArray, wire.POLICY_TOPIC, wire.qos_profile(wire.POLICY_TOPIC))
+        probe.spin_until_learner()
+        wait_for(lambda: n_bag_trials(bag) >= 2, 30, "the simulator's first trials")
+        src = EpisodeSource("lqr", "attacker", 5)
+        src.on_policy(got[0])
+        own = src.run_episodes(40)  # 3 valid ones are sent; the rest are the material of the bad ones
+        n = len(got[0].theta)
+
+        def m(i):
+            return src.to_msg(own[3 + i % 37])
+
+        def bad(i, kind):
+            msg = m(i)
+            if kind == "testbed":
+                _set_label(msg, "testbed", "cartpole")
+            elif kind == "too_large":  # a huge L claimed in the layout
+                msg.layout.dim[0].size = 10**9
+                _set_label(msg, "L", 10**9)
+            elif kind == "non_finite":
+                msg.data[n + i % 20] = float("nan") if i % 2 else float("inf")
+            elif kind == "bad_trial_id":  # a forged sender: claims to be sim1
+                _set_label(msg, "sender", "sim1")
+            elif kind == "duplicate":  # another trial under an id already accepted (one of the 3 valid ones)
+                _set_label(msg, "trial_id", own[i % 3].trial_id)
+            elif kind == "layout":
+                msg = Float64MultiArray(data=array("d", [float(i), 2.0, 3.0]))
+            elif kind == "unknown_policy":
+                fake = EpisodeSource("lqr", "attacker", 9)
+                fake.on_policy(wire.PolicyAnnouncement(f"p{9000 + i}", got[0].theta, got[0].param_names, "lqr",
+                                                       1, 3, 0, 1))
+                msg = fake.to_msg(fake.run_episodes(1)[0])
+            elif kind == "logp_mismatch":
+                msg.data[-1] += 0.25
+            elif kind == "metadata":
+                _set_label(msg, "T", "minus one")
+            return msg
+
+        kinds = ["testbed", "too_large", "non_finite", "bad_trial_id", "duplicate", "layout", "unknown_policy",
+                 "logp_mismatch", "metadata"]
+        for v in own[:3]:
+            pub.publish(src.to_msg(v))
+        for v in own[:3]:
+            pub.publish(src.to_msg(v))  # identical resends: acknowledged again, not refused
+        time.sleep(0.2)
+        for i in range(320):
+            kind = kinds[i % len(kinds)]
+            pub.publish(bad(i, kind))
+            expected.append(kind)
+            if i % 32 == 0:
+                big = Float64MultiArray(data=array("d", bytes(8 * 30_000)))  # 240 kB > max_trial_bytes
+                pub.publish(big)
+                expected.append("too_large")
+                # hostile policies: other testbed, NaN, wrong size, another format, garbage
+                for edit in ("testbed", "nan", "size", "format", "garbage", "nan"):
+                    p = wire.policy_to_msg(got[0])
+                    if edit == "testbed":
+                        _set_label(p, "testbed", "acrobot")
+                    elif edit == "nan":
+                        p.data[0] = float("nan")
+                    elif edit == "size":
+                        p.data = array("d", [0.1, 0.2, 0.3])
+                        p.layout.dim[0].size = p.layout.dim[0].stride = 3
+                        p.layout.dim[0].label = "a,b,c"
+                    elif edit == "format":
+                        _set_label(p, "format", "isps_policy/9")
+                    else:
+                        p = Float64MultiArray(data=array("d", [1.0]))
+                    ppub.publish(p)
+            time.sleep(0.004)
+        status = learner.wait(90)
+        out = learner.text()
+        sim.stop()
+        sim_out = sim.text()
+    finally:
+        if probe is not None:
+            probe.close()
+        sim.stop()
+        learner.stop()
+    assert status == 0, out[-3000:]
+    c = bagmod.read_bag(bag)
+    assert c.complete
+    # every refusal recorded, with its kind, in the order sent
+    assert [r.kind for r in c.refused] == expected
+    assert len([ln for ln in out.splitlines() if "refused trial" in ln]) == len(expected) == 330
+    # every valid trial: all the simulator sent, and the attacker's 3 valid ones, once each
+    ids = recorded_trial_ids(bag)
+    assert len(ids) == len(set(ids))
+    led = read_ledger(tmp_path / "sim1.ledger")
+    assert set(led["sent"]) <= set(ids) and not led["unacknowledged"]
+    assert set(ids) == set(led["sent"]) | {t.trial_id for t in own[:3]}
+    assert json.loads(bag.with_suffix(".final.json").read_text())["trials"] == len(ids)
+    assert out.count("resent: already recorded; acknowledged again") == 3
+    # the simulator ignored every hostile policy it received, and followed the learner's
+    assert "ignored policy message" in sim_out
+    assert any(t.startswith("sim1/") and not t.startswith("sim1/p0000/") for t in ids)

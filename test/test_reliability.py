@@ -118,6 +118,50 @@ def same_trial(a, b):
         getattr(a, n).tobytes() == getattr(b, n).tobytes() for n in ("theta", "states", "actions", "rewards", "log_probs"))
 
 
+class Probe:
+    """The test's own in-process rclpy node on the test's domain: it hears the latched policy (valid
+    ones, in ``policies``), publishes on /isps/trial, and spins on a thread; :meth:`close` in ``finally``."""
+
+    def __init__(self, env, name):
+        import rclpy
+        from rclpy.context import Context
+        from std_msgs.msg import Float64MultiArray
+
+        self.ctx = Context()
+        rclpy.init(context=self.ctx, domain_id=int(env["ROS_DOMAIN_ID"]))
+        self.node = rclpy.create_node(name, context=self.ctx)
+        self.ex = None
+        self.policies = []
+        self.node.create_subscription(Float64MultiArray, wire.POLICY_TOPIC, self._on_policy,
+                                      wire.qos_profile(wire.POLICY_TOPIC))
+        self.trial_pub = self.node.create_publisher(Float64MultiArray, wire.TRIAL_TOPIC,
+                                                    wire.qos_profile(wire.TRIAL_TOPIC))
+
+    def _on_policy(self, msg):
+        try:  # a test may publish hostile policies too
+            self.policies.append(wire.decode_policy(msg))
+        except wire.WireError:
+            pass
+
+    def spin_until_learner(self):
+        """Spin on a thread; wait for the latched policy and the learner's trial subscription."""
+        from rclpy.executors import SingleThreadedExecutor
+
+        self.ex = SingleThreadedExecutor(context=self.ctx)
+        self.ex.add_node(self.node)
+        threading.Thread(target=self.ex.spin, daemon=True).start()
+        wait_for(lambda: self.policies, 30, "the latched policy")
+        wait_for(lambda: self.trial_pub.get_subscription_count() >= 1, 30, "the learner's trial subscription")
+
+    def close(self):
+        import rclpy
+
+        if self.ex is not None:
+            self.ex.shutdown()
+        self.node.destroy_node()
+        rclpy.try_shutdown(context=self.ctx)
+
+
 # --------------------------------------------------------------------------------------
 # 1. a simulator killed mid-episode
 # --------------------------------------------------------------------------------------
@@ -404,14 +448,10 @@ def _set_label(msg, key, value):
 
 
 def test_bad_trials_refused_one_line_each_memory_unchanged(tmp_path, env):
-    import rclpy
-    from rclpy.context import Context
-    from rclpy.executors import SingleThreadedExecutor
+    from diagnostic_msgs.msg import DiagnosticArray
     from std_msgs.msg import Float64MultiArray, UInt8MultiArray
 
     from isps_ros.episodes import EpisodeSource
-
-    from diagnostic_msgs.msg import DiagnosticArray
 
     bag = tmp_path / "bad.mcap"
     max_bytes = 200_000
@@ -419,25 +459,16 @@ def test_bad_trials_refused_one_line_each_memory_unchanged(tmp_path, env):
     learner = Node("learner", {"testbed": "lqr", "iterations": 1, "trials_per_iteration": 3, "bag": str(bag),
                                "request_timeout": 30.0, "drain_timeout": 0.5, "max_trial_bytes": max_bytes},
                    env, tmp_path / "learner.log")
-    ctx = Context()
-    rclpy.init(context=ctx, domain_id=int(env["ROS_DOMAIN_ID"]))
-    node = ex = None
+    probe = None
     live_refused = []
     try:
-        node = rclpy.create_node("bad_publisher", context=ctx)
-        got = []
-        node.create_subscription(Float64MultiArray, wire.POLICY_TOPIC, lambda m: got.append(wire.decode_policy(m)),
-                                 wire.qos_profile(wire.POLICY_TOPIC))
+        probe = Probe(env, "bad_publisher")
+        node, pub, got = probe.node, probe.trial_pub, probe.policies
         node.create_subscription(UInt8MultiArray, wire.REFUSED_TOPIC,
                                  lambda m: live_refused.append(wire.decode_refused(m)), wire.qos_profile(wire.REFUSED_TOPIC))
         node.create_subscription(DiagnosticArray, wire.ACK_TOPIC, lambda m: acks.extend(wire.decode_ack(m)),
                                  wire.qos_profile(wire.ACK_TOPIC))
-        pub = node.create_publisher(Float64MultiArray, wire.TRIAL_TOPIC, wire.qos_profile(wire.TRIAL_TOPIC))
-        ex = SingleThreadedExecutor(context=ctx)
-        ex.add_node(node)
-        threading.Thread(target=ex.spin, daemon=True).start()
-        wait_for(lambda: got, 30, "the latched policy")
-        wait_for(lambda: pub.get_subscription_count() >= 1, 30, "the learner's trial subscription")
+        probe.spin_until_learner()
         wait_for(lambda: node.count_publishers(wire.REFUSED_TOPIC) >= 1, 30, "the refused publisher")
         src = EpisodeSource("lqr", "tester", 0)
         src.on_policy(got[0])
@@ -485,11 +516,8 @@ def test_bad_trials_refused_one_line_each_memory_unchanged(tmp_path, env):
         out = learner.text()
         wait_for(lambda: len(live_refused) >= 10, 5, "the live /isps/refused messages")
     finally:
-        if ex is not None:
-            ex.shutdown()
-        if node is not None:
-            node.destroy_node()
-        rclpy.try_shutdown(context=ctx)
+        if probe is not None:
+            probe.close()
         learner.stop()
     assert status == 0, out  # the node stayed up and finished on the good trials
     expected = [k for _, k in cases if k]
