@@ -9,12 +9,17 @@ topic contract is ``docs/protocol.md``.
 
 Parameters: every field of :class:`isps_ros.run_config.RunConfig` (testbed,
 algorithm, iterations, seed, bag, replay, initial_policy, initial_theta,
-request_timeout, final_json) and every field of the chosen algorithm's
+request_timeout, final_json, drain_timeout, max_trial_bytes, repair_replay, commit_interval) and every field of the chosen algorithm's
 configuration dataclass (for ``ours``: trials_per_iteration, ess_threshold, ...),
 each with its description.  Values are type-checked in the set-parameters
 callback and the whole configuration is validated by ``RunConfig`` /
 ``make_config`` at start-up; a bad value exits with status 2 and one error line.
 At runtime only ``request_timeout`` may change.
+
+Every trial gets a verdict on ``/isps/ack`` (``accepted`` once it is fsynced in the bag,
+``already_recorded`` for a resend, ``refused:<kind>``); with ``commit_interval`` > 0 the bag is
+fsynced once per interval and the verdicts and the latest policy wait for that fsync (group
+commit).  With ``repair_replay`` cut-off replay bags are repaired in place first.
 
 After the last iteration the node publishes the final policy (simulators stop),
 keeps accepting trials still in flight until ``drain_timeout`` seconds pass
@@ -88,6 +93,12 @@ class LearnerNode(Node):
         self._sub_trial = self.create_subscription(
             wire.message_class(wire.TOPIC_TYPES[wire.TRIAL_TOPIC]), wire.TRIAL_TOPIC, self._on_trial,
             wire.qos_profile(wire.TRIAL_TOPIC), raw=True)
+        #: group commit (commit_interval > 0): policies and acks wait for the next fsync of the bag
+        self._group = self.run.commit_interval > 0
+        self._pending_policy = None
+        self._pending_acks: list[tuple[str, str, str]] = []
+        if self._group:
+            self._commit_timer = self.create_timer(self.run.commit_interval, self._commit)
         self._last_activity = time.monotonic()
         self._draining = False
         self._timer = self.create_timer(
@@ -162,7 +173,7 @@ class LearnerNode(Node):
         self.final_path = self.run.resolved_final_json(self.bag_path)
         try:
             self.bag_path.parent.mkdir(parents=True, exist_ok=True)
-            self.bag = bagmod.BagWriter(self.bag_path, self.run.testbed)
+            self.bag = bagmod.BagWriter(self.bag_path, self.run.testbed, sync=self.run.commit_interval <= 0)
         except FileExistsError:
             raise StartupError(f"bag {str(self.bag_path)!r} already exists; a recording is never overwritten") from None
         except OSError as exc:
@@ -233,7 +244,22 @@ class LearnerNode(Node):
         # recorded first: a resumed learner continues request_seq after everything any
         # simulator may have seen (a simulator ignores a request_seq it has already had)
         self.bag.write_policy(msg)
-        self._pub_policy.publish(msg)
+        if self._group:
+            self._pending_policy = msg  # each announcement carries the whole state: the last one suffices
+        else:
+            self._pub_policy.publish(msg)
+
+    def _commit(self) -> None:
+        """Group commit: one fsync for everything written since the last, then publish what it made durable."""
+        if self._pending_policy is None and not self._pending_acks:
+            return
+        self.bag.commit()
+        if self._pending_policy is not None:
+            self._pub_policy.publish(self._pending_policy)
+            self._pending_policy = None
+        if self._pending_acks:
+            self._pub_ack.publish(wire.encode_ack(self._pending_acks, self.run.testbed, self._stamp()))
+            self._pending_acks = []
 
     def _publish_progress(self, values, message: str, level: int = 0) -> None:
         msg = wire.encode_progress(values, self.run.testbed, message, level, self._stamp())
@@ -283,8 +309,11 @@ class LearnerNode(Node):
 
     def _ack(self, trial_id: str, verdict: str, raw: bytes) -> None:
         """Tell the simulators the verdict on a trial (after it is durable, for accepted ones)."""
-        self._pub_ack.publish(wire.encode_ack([(trial_id, verdict, wire.message_digest(raw))], self.run.testbed,
-                                              self._stamp()))
+        entry = (trial_id, verdict, wire.message_digest(raw))
+        if self._group:
+            self._pending_acks.append(entry)
+        else:
+            self._pub_ack.publish(wire.encode_ack([entry], self.run.testbed, self._stamp()))
 
     def _handle(self, out: Outcome) -> None:
         for p in out.announcements:
@@ -314,6 +343,8 @@ class LearnerNode(Node):
         self._finish()
 
     def _finish(self) -> None:
+        if self._group:
+            self._commit()
         result = self.session.final_result()
         result["bag"] = str(self.bag_path)
         self.final_path.parent.mkdir(parents=True, exist_ok=True)

@@ -52,6 +52,8 @@ class RunConfig:
     max_trial_bytes: int = 64 * 1024 * 1024
     #: repair cut-off replay bags in place before resuming (isps bag repair; the original is kept as <bag>.cut)
     repair_replay: bool = False
+    #: group commit: seconds between fsyncs of the bag (0 = fsync every message); trials are acknowledged and policies published only after the fsync that makes them durable
+    commit_interval: float = 0.0
 
     def __post_init__(self):
         if self.testbed not in TESTBEDS:
@@ -85,6 +87,9 @@ class RunConfig:
         self.drain_timeout = float(self.drain_timeout)
         if not (math.isfinite(self.drain_timeout) and 0 <= self.drain_timeout <= 3600):
             raise ValueError(f"drain_timeout must be 0..3600 seconds, got {self.drain_timeout!r}")
+        self.commit_interval = float(self.commit_interval)
+        if not (math.isfinite(self.commit_interval) and 0 <= self.commit_interval <= 10):
+            raise ValueError(f"commit_interval must be 0..10 seconds, got {self.commit_interval!r}")
         if isinstance(self.max_trial_bytes, bool) or not isinstance(self.max_trial_bytes, int) \
                 or not 1024 <= self.max_trial_bytes <= 2**31:
             raise ValueError(f"max_trial_bytes must be an integer in 1024..2**31, got {self.max_trial_bytes!r}")

@@ -166,6 +166,8 @@ class SimulatorNode(Node):
             kind = self.source.on_policy(p)
             wanted = self.source.episodes_wanted()
         if kind == "new" and p.trials_wanted == 0:
+            with self._lock:  # the learner drains now: whatever it has not acknowledged, send again at once
+                self.outbox.resend_all()
             self.get_logger().info(f"policy {p.policy_id}: the learner's final policy (no trials wanted); idle")
         elif kind == "new":
             self.get_logger().info(f"policy {p.policy_id} (iteration {p.iteration}): "

@@ -71,15 +71,17 @@ def _sim(k, env, tmp_path, **extra):
     return Node("lqr_sim", params, env, tmp_path / f"sim{k}.log", node_name=f"sim{k}")
 
 
-def test_learner_kill_9_at_several_points_loses_and_doubles_nothing(tmp_path, env):
-    """Three kill -9s of the learner with two simulators running; each restart replays the previous
-    bag (the first one repaired in place, repair_replay:=true).  Every trial id any simulator sent is in
-    the final bag exactly once; each restarted learner's memory == the previous bag's trials; trials
-    in flight at a kill reached the next learner by a resend."""
+@pytest.mark.parametrize("commit_interval,kill_after", [(0.0, [4, 9, 8]), (0.05, [7])],
+                         ids=["fsync-per-trial", "group-commit"])
+def test_learner_kill_9_at_several_points_loses_and_doubles_nothing(tmp_path, env, commit_interval, kill_after):
+    """Three kill -9s of the learner with two simulators running (one with group commit); each restart
+    replays the previous bag (the first one repaired in place, repair_replay:=true).  Every trial id
+    any simulator sent is in the final bag exactly once; each restarted learner's memory == the
+    previous bag's trials; trials in flight at a kill reached the next learner by a resend."""
     iterations, M = 8, 6
     common = {"testbed": "lqr", "iterations": iterations, "trials_per_iteration": M, "seed": 0,
-              "request_timeout": 5.0, "drain_timeout": 2.0}
-    kill_after = [4, 9, 8]  # trials recorded by each learner before its kill -9
+              "request_timeout": 5.0, "drain_timeout": 2.0, "commit_interval": commit_interval}
+    # kill_after: trials recorded by each learner before its kill -9
     sims = [_sim(k, env, tmp_path) for k in (1, 2)]
     bags, logs, learners = [], [], []
     try:
@@ -195,10 +197,11 @@ def test_hostile_flood_during_a_run(tmp_path, env):
     from isps_ros.episodes import EpisodeSource
 
     bag = tmp_path / "hostile.mcap"
-    learner = Node("learner", {"testbed": "lqr", "iterations": 4, "trials_per_iteration": 6, "seed": 0,
+    # the simulator needs ~8 s for the run (30 trials x 0.25 s), the flood takes ~2 s: it ends mid-run
+    learner = Node("learner", {"testbed": "lqr", "iterations": 5, "trials_per_iteration": 6, "seed": 0,
                                "bag": str(bag), "request_timeout": 5.0, "drain_timeout": 1.5,
                                "max_trial_bytes": 200_000}, env, tmp_path / "learner.log")
-    sim = _sim(1, env, tmp_path, episode_delay=0.12)
+    sim = _sim(1, env, tmp_path, episode_delay=0.25)
     probe = None
     expected = []
     try:
@@ -273,6 +276,7 @@ def test_hostile_flood_during_a_run(tmp_path, env):
                         p = Float64MultiArray(data=array("d", [1.0]))
                     ppub.publish(p)
             time.sleep(0.004)
+        assert learner.proc.poll() is None, "the run ended before the flood did: not a test of a flood mid-run"
         status = learner.wait(90)
         out = learner.text()
         sim.stop()
