@@ -11,11 +11,12 @@ Isolation as in test_reliability.py (own ROS_DOMAIN_ID, localhost discovery, eve
 process bounded and killed in ``finally``).
 """
 import itertools
-import time
 import json
 import os
 import re
+import time
 
+import numpy as np
 import pytest
 
 from isps_ros import bag as bagmod
@@ -299,7 +300,55 @@ def test_hostile_flood_during_a_run(tmp_path, env):
     assert set(led["sent"]) <= set(ids) and not led["unacknowledged"]
     assert set(ids) == set(led["sent"]) | {t.trial_id for t in own[:3]}
     assert json.loads(bag.with_suffix(".final.json").read_text())["trials"] == len(ids)
-    assert out.count("resent: already recorded; acknowledged again") == 3
+    for t in own[:3]:  # the attacker's identical resends: acknowledged again, not refused (the simulator
+        # may resend too, when its verdicts lag behind under the flood)
+        assert out.count(f"trial {t.trial_id} resent: already recorded; acknowledged again") == 1
     # the simulator ignored every hostile policy it received, and followed the learner's
     assert "ignored policy message" in sim_out
     assert any(t.startswith("sim1/") and not t.startswith("sim1/p0000/") for t in ids)
+
+
+def test_full_outbox_stops_new_episodes_until_acknowledged(tmp_path, env):
+    """A simulator with outbox_size 3 facing a 'learner' (this test's probe) that does not answer: it
+    sends 3 trials, starts no fourth episode, resends the 3; a verdict with a wrong digest changes
+    nothing; verdicts with the right digests make room and it goes on."""
+    from diagnostic_msgs.msg import DiagnosticArray
+    from std_msgs.msg import Float64MultiArray
+
+    probe = Probe(env, "fake_learner")
+    sim = None
+    got = []
+    try:
+        probe.node.create_subscription(Float64MultiArray, wire.TRIAL_TOPIC, got.append,
+                                       wire.qos_profile(wire.TRIAL_TOPIC), raw=True)
+        ppub = probe.node.create_publisher(Float64MultiArray, wire.POLICY_TOPIC, wire.qos_profile(wire.POLICY_TOPIC))
+        apub = probe.node.create_publisher(DiagnosticArray, wire.ACK_TOPIC, wire.qos_profile(wire.ACK_TOPIC))
+        from rclpy.executors import SingleThreadedExecutor
+        import threading
+
+        probe.ex = SingleThreadedExecutor(context=probe.ctx)
+        probe.ex.add_node(probe.node)
+        threading.Thread(target=probe.ex.spin, daemon=True).start()
+        ppub.publish(wire.policy_to_msg(wire.PolicyAnnouncement("p0000", np.array([-0.5, 0.1]), ["K1", "K2"], "lqr", 1, 10, 0, 1)))
+        sim = _sim(1, env, tmp_path, episode_delay=0.0, outbox_size=3, ack_timeout=0.4)
+
+        def ids():
+            return [wire.decode_trial(r).trial_id for r in list(got)]
+        wait_for(lambda: "outbox full" in sim.text(), 30, "the outbox to fill")
+        wait_for(lambda: len(ids()) >= 6, 10, "resends of the 3 pending trials")
+        assert sorted(set(ids())) == [f"sim1/p0000/{k}" for k in range(3)]  # no fourth episode
+        first = {wire.decode_trial(r).trial_id: r for r in list(got)}
+        apub.publish(wire.encode_ack([("sim1/p0000/0", wire.ACK_ACCEPTED, "0" * 16)], "lqr"))  # wrong digest
+        time.sleep(1.0)
+        assert sorted(set(ids())) == [f"sim1/p0000/{k}" for k in range(3)]
+        apub.publish(wire.encode_ack([(t, wire.ACK_ACCEPTED, wire.message_digest(r)) for t, r in first.items()], "lqr"))
+        wait_for(lambda: len(set(ids())) >= 6, 10, "new episodes once the outbox has room")
+        assert sorted(set(ids()))[:6] == sorted(f"sim1/p0000/{k}" for k in range(6))
+        sim.stop()
+        out = sim.text()
+    finally:
+        if sim is not None:
+            sim.stop()
+        probe.close()
+    m = re.search(r"sent (\d+) trials, (\d+) acknowledged, 0 refused, (\d+) unacknowledged, (\d+) resends", out)
+    assert m and int(m.group(2)) == 3 and int(m.group(1)) == 3 + int(m.group(3)) and int(m.group(4)) >= 3, out[-1500:]
