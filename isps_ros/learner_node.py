@@ -9,8 +9,8 @@ topic contract is ``docs/protocol.md``.
 
 Parameters: every field of :class:`isps_ros.run_config.RunConfig` (testbed,
 algorithm, iterations, seed, bag, replay, initial_policy, initial_theta,
-request_timeout, final_json, drain_timeout, max_trial_bytes, repair_replay, commit_interval) and every field of the chosen algorithm's
-configuration dataclass (for ``ours``: trials_per_iteration, ess_threshold, ...),
+request_timeout, final_json, drain_timeout, max_trial_bytes, repair_replay,
+commit_interval) and every field of the chosen algorithm's configuration dataclass (for ``ours``: trials_per_iteration, ess_threshold, ...),
 each with its description.  Values are type-checked in the set-parameters
 callback and the whole configuration is validated by ``RunConfig`` /
 ``make_config`` at start-up; a bad value exits with status 2 and one error line.
@@ -88,8 +88,6 @@ class LearnerNode(Node):
                                                   wire.REFUSED_TOPIC, wire.qos_profile(wire.REFUSED_TOPIC))
         self._pub_ack = self.create_publisher(wire.message_class(wire.TOPIC_TYPES[wire.ACK_TOPIC]),
                                               wire.ACK_TOPIC, wire.qos_profile(wire.ACK_TOPIC))
-        #: resent trials that were already recorded (acknowledged again, not refused)
-        self.resends = 0
         self._sub_trial = self.create_subscription(
             wire.message_class(wire.TOPIC_TYPES[wire.TRIAL_TOPIC]), wire.TRIAL_TOPIC, self._on_trial,
             wire.qos_profile(wire.TRIAL_TOPIC), raw=True)
@@ -276,7 +274,6 @@ class LearnerNode(Node):
             self._refuse(raw, err)
             return
         if not new:  # sent again by a simulator that missed our acknowledgement: already durable
-            self.resends += 1
             self.get_logger().info(f"trial {trial.trial_id} resent: already recorded; acknowledged again")
             self._ack(trial.trial_id, wire.ACK_RECORDED, raw)
             return

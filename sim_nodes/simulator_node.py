@@ -31,8 +31,9 @@ ledger : str
     Optional file: one line per ``sent``/``resent``/``ack`` event (default: none).
 
 Every trial published is logged (``sent trial <id>``; a resend ``re-published
-trial <id>``) and the totals are printed at exit (``sent <n> trials, <a>
-acknowledged, <u> unacknowledged``): the ledger a post-mortem compares with the bag.
+trial <id>``) and the totals are printed at exit (``sent <n> trials`` and ``outbox:
+<a> acknowledged, <r> refused, <u> unacknowledged, <k> resends``): the ledger a
+post-mortem compares with the bag.
 
 Episodes run on a worker thread, so the subscription keeps receiving policy
 updates while an episode runs; the decision logic (which policy, how many
@@ -103,6 +104,7 @@ class SimulatorNode(Node):
         self.published = 0
         self._matched = False
         self._full_warned = False
+        self._outbox_closed = False
         self._lock = threading.Lock()
         self._wake = threading.Event()
         self._stop = threading.Event()
@@ -253,6 +255,12 @@ class SimulatorNode(Node):
         self._wake.set()
         if self._worker.is_alive():
             self._worker.join(timeout=5.0)
+        if not self._outbox_closed:
+            self._outbox_closed = True
+            ob = self.outbox
+            print(f"[{self.source.name}] outbox: {ob.acked} acknowledged, {ob.refused} refused, "
+                  f"{len(ob)} unacknowledged, {ob.resends} resends", flush=True)
+            ob.close()  # the ledger names every unacknowledged trial
         return super().destroy_node()
 
 
@@ -272,9 +280,6 @@ def main(testbed: str, args=None) -> int:
     finally:
         if node is not None:
             node.destroy_node()
-            ob = node.outbox
-            print(f"[{node.source.name}] sent {node.published} trials, {ob.acked} acknowledged, "
-                  f"{ob.refused} refused, {len(ob)} unacknowledged, {ob.resends} resends", flush=True)
-            ob.close()
+            print(f"[{node.source.name}] sent {node.published} trials", flush=True)
         rclpy.try_shutdown()
     return status

@@ -145,8 +145,9 @@ def test_learner_kill_9_at_several_points_loses_and_doubles_nothing(tmp_path, en
     # trials in flight at the kills were delivered by a resend, and none of those was doubled
     assert resent and set(resent) <= set(ids)
     for out in sim_out:
-        m = re.search(r"sent (\d+) trials, (\d+) acknowledged, 0 refused, 0 unacknowledged, (\d+) resends", out)
-        assert m and m.group(1) == m.group(2), out[-1500:]
+        m = re.search(r"sent (\d+) trials", out)
+        a = re.search(r"outbox: (\d+) acknowledged, 0 refused, 0 unacknowledged, (\d+) resends", out)
+        assert m and a and m.group(1) == a.group(1), out[-1500:]
 
 
 def test_rerequest_before_any_simulator_is_matched_is_harmless(tmp_path, env):
@@ -323,12 +324,7 @@ def test_full_outbox_stops_new_episodes_until_acknowledged(tmp_path, env):
                                        wire.qos_profile(wire.TRIAL_TOPIC), raw=True)
         ppub = probe.node.create_publisher(Float64MultiArray, wire.POLICY_TOPIC, wire.qos_profile(wire.POLICY_TOPIC))
         apub = probe.node.create_publisher(DiagnosticArray, wire.ACK_TOPIC, wire.qos_profile(wire.ACK_TOPIC))
-        from rclpy.executors import SingleThreadedExecutor
-        import threading
-
-        probe.ex = SingleThreadedExecutor(context=probe.ctx)
-        probe.ex.add_node(probe.node)
-        threading.Thread(target=probe.ex.spin, daemon=True).start()
+        probe.spin()
         ppub.publish(wire.policy_to_msg(wire.PolicyAnnouncement("p0000", np.array([-0.5, 0.1]), ["K1", "K2"], "lqr", 1, 10, 0, 1)))
         sim = _sim(1, env, tmp_path, episode_delay=0.0, outbox_size=3, ack_timeout=0.4)
 
@@ -350,5 +346,7 @@ def test_full_outbox_stops_new_episodes_until_acknowledged(tmp_path, env):
         if sim is not None:
             sim.stop()
         probe.close()
-    m = re.search(r"sent (\d+) trials, (\d+) acknowledged, 0 refused, (\d+) unacknowledged, (\d+) resends", out)
-    assert m and int(m.group(2)) == 3 and int(m.group(1)) == 3 + int(m.group(3)) and int(m.group(4)) >= 3, out[-1500:]
+    m = re.search(r"sent (\d+) trials", out)
+    a = re.search(r"outbox: (\d+) acknowledged, 0 refused, (\d+) unacknowledged, (\d+) resends", out)
+    assert m and a and int(a.group(1)) == 3 and int(m.group(1)) == 3 + int(a.group(2)) and int(a.group(3)) >= 3, \
+        out[-1500:]

@@ -143,13 +143,17 @@ class Probe:
         except wire.WireError:
             pass
 
-    def spin_until_learner(self):
-        """Spin on a thread; wait for the latched policy and the learner's trial subscription."""
+    def spin(self):
+        """Spin the node on a daemon thread."""
         from rclpy.executors import SingleThreadedExecutor
 
         self.ex = SingleThreadedExecutor(context=self.ctx)
         self.ex.add_node(self.node)
         threading.Thread(target=self.ex.spin, daemon=True).start()
+
+    def spin_until_learner(self):
+        """Spin on a thread; wait for the latched policy and the learner's trial subscription."""
+        self.spin()
         wait_for(lambda: self.policies, 30, "the latched policy")
         wait_for(lambda: self.trial_pub.get_subscription_count() >= 1, 30, "the learner's trial subscription")
 
