@@ -132,8 +132,9 @@ def test_simulators_on_other_hosts_survive_a_link_outage(tmp_path):
         wait_for(lambda: from_sim(0) >= 2 and from_sim(1) >= 2, 60, "trials from both simulator hosts")
         hosts.link(1, up=False)
         down_at = time.time()
+        time.sleep(0.5)  # what was already in the learner's socket buffer is taken by now
         n1_down, n0_down = from_sim(1), from_sim(0)
-        time.sleep(4.0)
+        time.sleep(3.5)
         during = from_sim(0) - n0_down, from_sim(1) - n1_down
         hosts.link(1, up=True)
         up_at = time.time()
