@@ -2,6 +2,7 @@
 
     PYTHONPATH=. python bench/scale.py --sims 1 4 8 --commit-interval 0 0.02 --trials 300 \
         --profile --out /tmp/scale
+    PYTHONPATH=. python bench/scale.py --net local hosts --log-level warn --out /tmp/scale_net
 
 For each (number of simulators, commit_interval) it starts the learner (LQR, ``ours``, one
 iteration of ``--trials`` trials at the initial policy, then the final proposal) and that many
@@ -15,7 +16,8 @@ still in a simulator's outbox when it was stopped, i.e. sent but never recorded 
 Simulators resend after ``ack_timeout`` 1 s and the learner drains for 3 s, so resends of trials
 DDS dropped under overload (the learner's KEEP_LAST 1000 reader history overflowing) are taken.
 
-``--profile`` runs the learner once more per configuration under cProfile and splits the time of
+``--net hosts`` puts every simulator in its own network namespace (a stand-in machine, UDP over
+veth links, SUBNET discovery; needs root).  ``--profile`` runs the learner once more per configuration under cProfile and splits the time of
 its trial callback into validation, bag writing (of which fsync), the search (proposals) and
 publishing, and reports the executor's idle time.  Results: docs/benchmarks.md.
 """
@@ -39,9 +41,18 @@ from isps_ros.episodes import read_ledger  # noqa: E402
 
 
 def run_once(out: Path, n_sims: int, commit_interval: float, trials: int, domain: int, profile: bool,
-             log_level: str = "info") -> dict:
+             log_level: str = "info", hosts: bool = False) -> dict:
     out.mkdir(parents=True, exist_ok=True)
     env = launch.ros_env(domain)
+    net = None
+    if hosts:  # every simulator on its own "machine" (network namespace), UDP through veth links
+        from isps_ros.netns import Hosts, dds_env
+
+        net = Hosts(n_sims)
+        env = dds_env(env)
+
+    def where(k, cmd):
+        return cmd if net is None else net.command(net.learner_ns if k is None else net.sim_ns[k], cmd)
     bag = out / "run.mcap"
     for p in out.glob("*"):
         p.unlink()
@@ -51,16 +62,18 @@ def run_once(out: Path, n_sims: int, commit_interval: float, trials: int, domain
     sims = []
     for k in range(n_sims):
         log = open(out / f"sim{k}.log", "w")
-        sims.append((launch.start("lqr_sim", {"name": f"sim{k}", "seed": k, "ledger": str(out / f"sim{k}.ledger"),
-                                              "ack_timeout": 1.0, "outbox_size": 1000},
-                                  env=env, node_name=f"sim{k}", stdout=log, stderr=subprocess.STDOUT), log))
+        cmd = launch.node_command("lqr_sim", {"name": f"sim{k}", "seed": k, "ledger": str(out / f"sim{k}.ledger"),
+                                              "ack_timeout": 1.0, "outbox_size": 1000}, f"sim{k}")
+        sims.append((subprocess.Popen(where(k, cmd), env=env, start_new_session=True, stdout=log,
+                                      stderr=subprocess.STDOUT), log))
     time.sleep(1.0)
     cmd = launch.node_command("learner", params) + ["--log-level", log_level]
     prof = out / "learner.prof"
     if profile:
         cmd = [sys.executable, "-m", "cProfile", "-o", str(prof)] + cmd[1:]
     llog = open(out / "learner.log", "w")
-    learner = subprocess.Popen(cmd, env=env, start_new_session=True, stdout=llog, stderr=subprocess.STDOUT)
+    learner = subprocess.Popen(where(None, cmd), env=env, start_new_session=True, stdout=llog,
+                               stderr=subprocess.STDOUT)
     try:
         status = learner.wait(timeout=300)
     finally:
@@ -69,6 +82,8 @@ def run_once(out: Path, n_sims: int, commit_interval: float, trials: int, domain
             launch.stop(p)
             log.close()
         llog.close()
+        if net is not None:
+            net.close()
     if status != 0:
         raise RuntimeError(f"learner exited {status}: {(out / 'learner.log').read_text()[-2000:]}")
     scan = bagmod.scan_mcap(bag)
@@ -80,7 +95,7 @@ def run_once(out: Path, n_sims: int, commit_interval: float, trials: int, domain
         sent += led["sent"]
         unacked += led["unacknowledged"]
     span = (max(times) - min(times)) / 1e9
-    res = {"sims": n_sims, "commit_interval": commit_interval, "log_level": log_level, "accepted": len(ids), "span_s": round(span, 3),
+    res = {"sims": n_sims, "hosts": hosts, "commit_interval": commit_interval, "log_level": log_level, "accepted": len(ids), "span_s": round(span, 3),
            "trials_per_s": round((len(ids) - 1) / span, 1) if span > 0 else None,
            "ids_unique": len(ids) == len(set(ids)), "sent": len(sent), "unacknowledged": len(unacked),
            "all_sent_recorded": set(sent) <= set(ids), "profiled": profile}
@@ -125,19 +140,23 @@ def main(argv=None) -> int:
     ap.add_argument("--trials", type=int, default=300, help="trials wanted (one iteration at the initial policy)")
     ap.add_argument("--profile", action="store_true", help="also one cProfile run per configuration")
     ap.add_argument("--domain", type=int, default=77)
+    ap.add_argument("--net", nargs="+", default=["local"], choices=["local", "hosts"],
+                    help="local: every process on localhost; hosts: each simulator in its own network "
+                    "namespace (needs root; isps_ros.netns)")
     ap.add_argument("--log-level", nargs="+", default=["info"], choices=["debug", "info", "warn"],
                     help="learner log levels to run (info logs one line per accepted trial)")
     ap.add_argument("--out", default="/tmp/isps_scale")
     args = ap.parse_args(argv)
     results = []
-    for level in args.log_level:
-        for ci in args.commit_interval:
-            for n in args.sims:
-                for prof in ([False, True] if args.profile else [False]):
-                    r = run_once(Path(args.out) / f"s{n}_c{ci}_{level}_{'p' if prof else 'r'}", n, ci, args.trials,
-                                 args.domain, prof, level)
-                    print(json.dumps(r), flush=True)
-                    results.append(r)
+    for net in args.net:
+        for level in args.log_level:
+            for ci in args.commit_interval:
+                for n in args.sims:
+                    for prof in ([False, True] if args.profile else [False]):
+                        r = run_once(Path(args.out) / f"{net}_s{n}_c{ci}_{level}_{'p' if prof else 'r'}", n, ci,
+                                     args.trials, args.domain, prof, level, net == "hosts")
+                        print(json.dumps(r), flush=True)
+                        results.append(r)
     Path(args.out).mkdir(parents=True, exist_ok=True)
     (Path(args.out) / "scale.json").write_text(json.dumps(results, indent=1) + "\n")
     return 0

@@ -11,7 +11,6 @@ veth links, which the test must be able to cut.
 
 Needs root (CI runs as root); skipped, with the reason, without the privilege.
 """
-import itertools
 import json
 import os
 import re
@@ -24,57 +23,10 @@ import pytest
 from isps_ros import bag as bagmod
 from isps_ros import launch
 from isps_ros.episodes import read_ledger
+from isps_ros.netns import Hosts, dds_env
 from test_reliability import Node, recorded_trial_ids, wait_for
 
 pytestmark = pytest.mark.ros
-_counter = itertools.count()
-
-
-def _ip(*args):
-    r = subprocess.run(["ip", *args], capture_output=True, text=True, timeout=20)
-    if r.returncode != 0:
-        raise RuntimeError(f"ip {' '.join(args)}: {r.stderr.strip()}")
-
-
-class Hosts:
-    """``n_sims`` simulator namespaces bridged to a learner namespace on 10.213.<k>.0/24."""
-
-    def __init__(self, n_sims: int):
-        tag = f"isps{os.getpid() % 100000}x{next(_counter)}"
-        self.k = 1 + (os.getpid() + 7 * next(_counter)) % 250
-        self.learner_ns = f"{tag}L"
-        self.sim_ns = [f"{tag}S{i}" for i in range(n_sims)]
-        self.learner_ip = f"10.213.{self.k}.1"
-        self.created = []
-        try:
-            for ns in [self.learner_ns, *self.sim_ns]:
-                _ip("netns", "add", ns)
-                self.created.append(ns)
-                _ip("-n", ns, "link", "set", "lo", "up")
-            L = self.learner_ns
-            _ip("-n", L, "link", "add", "br0", "type", "bridge")
-            _ip("-n", L, "addr", "add", f"{self.learner_ip}/24", "dev", "br0")
-            _ip("-n", L, "link", "set", "br0", "up")
-            _ip("-n", L, "route", "add", "224.0.0.0/4", "dev", "br0")  # DDS discovery multicast
-            for i, ns in enumerate(self.sim_ns):
-                _ip("-n", L, "link", "add", f"v{i}", "type", "veth", "peer", "name", "eth0", "netns", ns)
-                _ip("-n", L, "link", "set", f"v{i}", "master", "br0")
-                _ip("-n", L, "link", "set", f"v{i}", "up")
-                _ip("-n", ns, "addr", "add", f"10.213.{self.k}.{i + 2}/24", "dev", "eth0")
-                _ip("-n", ns, "link", "set", "eth0", "up")
-                _ip("-n", ns, "route", "add", "224.0.0.0/4", "dev", "eth0")
-        except Exception:
-            self.close()
-            raise
-
-    def link(self, i: int, up: bool) -> None:
-        """Cut or restore simulator host i's link (the learner's end of its veth)."""
-        _ip("-n", self.learner_ns, "link", "set", f"v{i}", "up" if up else "down")
-
-    def close(self) -> None:
-        for ns in reversed(self.created):
-            subprocess.run(["ip", "netns", "del", ns], capture_output=True, timeout=20)
-        self.created = []
 
 
 def _hosts_or_skip(n):
@@ -92,7 +44,7 @@ class NsNode(Node):
     def __init__(self, ns, exe, params, env, log, node_name=None):
         self.log = log
         self._f = open(log, "w")
-        cmd = ["ip", "netns", "exec", ns] + launch.node_command(exe, params, node_name)
+        cmd = ["ip", "netns", "exec", ns, *launch.node_command(exe, params, node_name)]
         self.proc = subprocess.Popen(cmd, env=env, start_new_session=True, stdout=self._f, stderr=subprocess.STDOUT)
 
 
@@ -104,10 +56,8 @@ def _times(text, pattern):
 def test_simulators_on_other_hosts_survive_a_link_outage(tmp_path):
     hosts = _hosts_or_skip(2)
     domain = 150 + os.getpid() % 50
-    base = launch.ros_env(domain)
-    base["ROS_AUTOMATIC_DISCOVERY_RANGE"] = "SUBNET"
-    base["FASTDDS_BUILTIN_TRANSPORTS"] = "UDPv4"
-    sim_env = [dict(base), {**base, "ROS_STATIC_PEERS": hosts.learner_ip}]
+    base = dds_env(launch.ros_env(domain))
+    sim_env = [base, dds_env(base, static_peers=hosts.learner_ip)]
     bag = tmp_path / "hosts.mcap"
     M, iterations = 6, 7  # long enough that the run goes on well after the link is back
     nodes = []
