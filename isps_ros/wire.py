@@ -13,6 +13,7 @@ topic              type                                     content
 ``/isps/policy``   ``std_msgs/msg/Float64MultiArray``       the current policy (latched)
 ``/isps/progress`` ``diagnostic_msgs/msg/DiagnosticArray``  learner diagnostics
 ``/isps/refused``  ``std_msgs/msg/UInt8MultiArray``         raw refused message + reason
+``/isps/ack``      ``diagnostic_msgs/msg/DiagnosticArray``  verdict per trial id (delivery)
 =================  =======================================  ===============================
 
 The module has three layers, so that the validation logic is testable without
