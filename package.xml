@@ -31,6 +31,7 @@
   <test_depend>python3-pytest-timeout</test_depend>
   <test_depend>python3-matplotlib</test_depend>
   <test_depend>python3-colcon-common-extensions</test_depend>
+  <test_depend>python3-hypothesis</test_depend>
   <!-- rosbags (an independent bag reader in the tests), cma and scikit-optimize: PyPI only, see README. -->
 
   <export>

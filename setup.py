@@ -29,7 +29,7 @@ setup(
         ],
         # colcon: the test of the ament_python layout builds the package with colcon
         "test": [
-            "pytest", "pytest-timeout", "rosbags", "matplotlib", "cma", "scikit-optimize",
+            "pytest", "pytest-timeout", "rosbags", "matplotlib", "cma", "scikit-optimize", "hypothesis",
             "colcon-core", "colcon-ros", "colcon-python-setup-py", "colcon-library-path",
         ],
         "comparators": ["cma", "scikit-optimize"],

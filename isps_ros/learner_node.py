@@ -11,12 +11,17 @@ topic contract is ``docs/protocol.md``.
 
 Parameters: every field of :class:`isps_ros.run_config.RunConfig` (testbed,
 algorithm, iterations, seed, bag, replay, initial_policy, initial_theta,
-request_timeout, final_json, drain_timeout, max_trial_bytes, gym_*) and every field of the chosen algorithm's
-configuration dataclass (for ``ours``: trials_per_iteration, ess_threshold, ...),
+request_timeout, final_json, drain_timeout, max_trial_bytes, repair_replay, commit_interval, gym_*)
+and every field of the chosen algorithm's configuration dataclass (for ``isps``: trials_per_iteration, ess_threshold, lcb_lambda, tr_radius, ...),
 each with its description.  Values are type-checked in the set-parameters
 callback and the whole configuration is validated by ``RunConfig`` /
 ``make_config`` at start-up; a bad value exits with status 2 and one error line.
 At runtime only ``request_timeout`` may change.
+
+Every trial gets a verdict on ``/isps/ack`` (``accepted`` once it is fsynced in the bag,
+``already_recorded`` for a resend, ``refused:<kind>``); with ``commit_interval`` > 0 the bag is
+fsynced once per interval and the verdicts and the latest policy wait for that fsync (group
+commit).  With ``repair_replay`` cut-off replay bags are repaired in place first.
 
 After the last iteration the node publishes the final policy (simulators stop),
 keeps accepting trials still in flight until ``drain_timeout`` seconds pass
@@ -89,9 +94,17 @@ class LearnerNode(Node):
                                                    wire.PROGRESS_TOPIC, wire.qos_profile(wire.PROGRESS_TOPIC))
         self._pub_refused = self.create_publisher(wire.message_class(wire.TOPIC_TYPES[wire.REFUSED_TOPIC]),
                                                   wire.REFUSED_TOPIC, wire.qos_profile(wire.REFUSED_TOPIC))
+        self._pub_ack = self.create_publisher(wire.message_class(wire.TOPIC_TYPES[wire.ACK_TOPIC]),
+                                              wire.ACK_TOPIC, wire.qos_profile(wire.ACK_TOPIC))
         self._sub_trial = self.create_subscription(
             wire.message_class(wire.TOPIC_TYPES[wire.TRIAL_TOPIC]), wire.TRIAL_TOPIC, self._on_trial,
             wire.qos_profile(wire.TRIAL_TOPIC), raw=True)
+        #: group commit (commit_interval > 0): policies and acks wait for the next fsync of the bag
+        self._group = self.run.commit_interval > 0
+        self._pending_policy = None
+        self._pending_acks: list[tuple[str, str, str]] = []
+        if self._group:
+            self._commit_timer = self.create_timer(self.run.commit_interval, self._commit)
         self._last_activity = time.monotonic()
         self._draining = False
         self._timer = self.create_timer(
@@ -164,7 +177,8 @@ class LearnerNode(Node):
         self.final_path = self.run.resolved_final_json(self.bag_path)
         try:
             self.bag_path.parent.mkdir(parents=True, exist_ok=True)
-            self.bag = bagmod.BagWriter(self.bag_path, self.run.testbed, testbed_options=self.run.testbed_options())
+            self.bag = bagmod.BagWriter(self.bag_path, self.run.testbed, testbed_options=self.run.testbed_options(),
+                                        sync=self.run.commit_interval <= 0)
         except FileExistsError:
             raise StartupError(f"bag {str(self.bag_path)!r} already exists; a recording is never overwritten") from None
         except OSError as exc:
@@ -196,6 +210,13 @@ class LearnerNode(Node):
                                    f"(first: {bad[0]}); refusing to resume without them")
             if not c.complete:
                 self.get_logger().warning(f"replay {c.message}")
+                if self.run.repair_replay:
+                    try:
+                        r = bagmod.repair_bag(path)
+                        c = bagmod.read_bag(path)
+                    except (bagmod.BagError, OSError) as exc:
+                        raise StartupError(f"replay bag {path!r} could not be repaired: {exc}") from None
+                    self.get_logger().info(f"replay bag repaired: {r.message}")
             contents.append(c)
         if not contents:
             return contents
@@ -232,7 +253,22 @@ class LearnerNode(Node):
         # recorded first: a resumed learner continues request_seq after everything any
         # simulator may have seen (a simulator ignores a request_seq it has already had)
         self.bag.write_policy(msg)
-        self._pub_policy.publish(msg)
+        if self._group:
+            self._pending_policy = msg  # each announcement carries the whole state: the last one suffices
+        else:
+            self._pub_policy.publish(msg)
+
+    def _commit(self) -> None:
+        """Group commit: one fsync for everything written since the last, then publish what it made durable."""
+        if self._pending_policy is None and not self._pending_acks:
+            return
+        self.bag.commit()
+        if self._pending_policy is not None:
+            self._pub_policy.publish(self._pending_policy)
+            self._pending_policy = None
+        if self._pending_acks:
+            self._pub_ack.publish(wire.encode_ack(self._pending_acks, self.run.testbed, self._stamp()))
+            self._pending_acks = []
 
     def _publish_progress(self, values, message: str, level: int = 0) -> None:
         msg = wire.encode_progress(values, self.run.testbed, message, level, self._stamp())
@@ -244,13 +280,18 @@ class LearnerNode(Node):
             return
         try:
             trial = wire.decode_trial(raw, self.session.validator)
-            self.session.check(trial)
+            new = self.session.check(trial)
         except wire.WireError as err:
             self._refuse(raw, err)
+            return
+        if not new:  # sent again by a simulator that missed our acknowledgement: already durable
+            self.get_logger().debug(f"trial {trial.trial_id} resent: already recorded; acknowledged again")
+            self._ack(trial.trial_id, wire.ACK_RECORDED, raw)
             return
         # durable first: a trial is in the bag before it is in memory, so memory <= bag always
         self.bag.write_trial(raw)
         out = self.session.add(trial)  # cannot refuse: session.check passed
+        self._ack(trial.trial_id, wire.ACK_ACCEPTED, raw)
         n_pol = self.session.received(trial.policy_id)
         cur = self.session.current
         late = " (late: after the final policy)" if self._draining else ""
@@ -270,6 +311,17 @@ class LearnerNode(Node):
         msg = wire.refused_to_msg(refused, self.session.validator.limits)
         self._pub_refused.publish(msg)
         self.bag.write(wire.REFUSED_TOPIC, msg)
+        tid = wire.trial_id_of(raw) if sender else ""
+        if tid:  # a final answer: the sender stops resending it
+            self._ack(tid, wire.ACK_REFUSED_PREFIX + err.kind, raw)
+
+    def _ack(self, trial_id: str, verdict: str, raw: bytes) -> None:
+        """Tell the simulators the verdict on a trial (after it is durable, for accepted ones)."""
+        entry = (trial_id, verdict, wire.message_digest(raw))
+        if self._group:
+            self._pending_acks.append(entry)
+        else:
+            self._pub_ack.publish(wire.encode_ack([entry], self.run.testbed, self._stamp()))
 
     def _handle(self, out: Outcome) -> None:
         for p in out.announcements:
@@ -299,6 +351,8 @@ class LearnerNode(Node):
         self._finish()
 
     def _finish(self) -> None:
+        if self._group:
+            self._commit()
         result = self.session.final_result()
         result["bag"] = str(self.bag_path)
         self.final_path.parent.mkdir(parents=True, exist_ok=True)
@@ -328,12 +382,16 @@ class LearnerNode(Node):
         if p is None:
             return
         self._publish_policy(p)
+        # the DDS view of who could answer: 0 means no simulator is discovered (yet), e.g. at start-up
+        # while discovery is still running; a dead simulator stays matched until its lease expires
+        matched = self._sub_trial.get_publisher_count()
         line = (f"no trial for policy {p.policy_id} in {waited:.1f} s; re-requested "
-                f"({p.trials_received}/{p.trials_wanted} received, request_seq {p.request_seq})")
+                f"({p.trials_received}/{p.trials_wanted} received, request_seq {p.request_seq}; "
+                f"{matched} trial publishers matched)")
         self.get_logger().warning(line)
         self._publish_progress({"iteration": self.session.iteration, "iterations": self.run.iterations,
                                 "trials": self.session.memory.n_trials, "policy_id": p.policy_id,
-                                "rerequest": True}, line, level=1)
+                                "rerequest": True, "matched_publishers": matched}, line, level=1)
         self._last_activity = time.monotonic()
 
     def destroy_node(self):
