@@ -1,44 +1,56 @@
-"""``isps``: the product's learner -- the paper's memory search made pessimistic and self-calibrating.
+"""``isps``: the product's learner -- the paper's memory search made pessimistic, self-calibrating and global.
 
 The paper's method (``ours``, :mod:`isps_ros.learners.ours`) maximises U_hat over the
 region where the ESS reaches a fixed threshold.  Maximising a noisy estimate picks the
 theta where a few lucky trials dominate (the winner's curse): on acrobot, with an ESS of
 2 out of hundreds of 400-step trials, the proposals' U_hat exceeded the realised return
-at 243 of 245 proposals.  ``isps`` keeps everything that makes the method trial-efficient
--- every past trial in memory, the mixture importance weights, the centred matrix
-baseline, the candidate list of all past policies, the Armijo ascent, no trial spent on
-the search -- and changes two things:
+at 243 of 245 proposals.  And an importance-sampled estimate sees nothing beyond the
+data's support, so where every trial fails alike (cartpole's early pool policies) the
+search has no direction.  ``isps`` keeps what makes the method trial-efficient -- every
+past trial in memory, the mixture importance weights, the (centred) matrix baseline, the
+candidate list of all past policies, the Armijo ascent, no trial spent on the search --
+and changes three things:
 
 1. **A lower confidence bound as the objective.**  The search maximises
 
-       LCB(theta) = U_hat(theta) - lambda * s / sqrt(ESS(theta))
+       LCB(theta) = U_hat(theta) - lcb_lambda * se(theta)
 
-   where ``s`` is the pooled within-policy standard deviation of the returns in memory
-   (the noise of one trial) and ESS the whole-trajectory effective sample size (Kish's,
-   Section 5).  ``s / sqrt(ESS)`` is the standard error of a mean of ESS independent
-   trials: the penalty is ``lambda`` standard errors.  It depends on theta only through
-   the ESS, i.e. the Renyi-2 divergence between pi_theta and the mixture of past
-   policies (ESS ~= N / exp(D_2)), so it is the POIS bound (Metelli et al. 2018) with
-   the return's noise in place of its range.  It moves with the rewards as U does:
-   shift-equivariant, scale-equivariant.  Unlike the self-normalised sample variance it
-   cannot be fooled by two lucky trials that agree.
+   with ``se`` the standard error of :attr:`isps_ros.estimators.Estimate.se`: the larger
+   of the delta-method standard error of the weighted estimate and s(theta)/sqrt(ESS),
+   s(theta) the per-trial return noise at theta from within-policy deviations (a few
+   agreeing lucky trials cannot make it small).  ``s / sqrt(ESS)`` depends on theta through
+   the ESS, i.e. the Renyi-2 divergence between pi_theta and the mixture of past policies
+   (ESS ~= N / exp(D_2)): the POIS bound (Metelli et al. 2018) with the return's noise in
+   place of its range.  LCB moves with the rewards as U does (shift- and scale-equivariant).
 
-2. **A trust region that calibrates itself.**  The ESS threshold is the radius of the
-   region, in the policy's own metric (an ESS ball is a Renyi-divergence ball, so one
-   setting serves gains of size 1 and of size 200).  After each batch the realised mean
-   return R_bar of the trials just run is compared with the estimate that chose them:
+2. **A trust region that calibrates itself** (:class:`PessimisticSearch`).  Each ascent
+   may move at most ``radius`` nats of trajectory KL divergence from its start, estimated
+   on the start policy's own trials (the policy's own metric: one radius serves gains of
+   size 1 and of size 200), on top of the ESS floor ``ess_threshold``.  After each batch
+   the realised mean return R_bar of the trials just run is compared with the U_hat that
+   chose them, in standard errors of R_bar: z = (R_bar - U_hat) / se(R_bar).
+   z < -``tr_z`` (the model was trusted too far): the radius shrinks by ``tr_factor``;
+   z > -1 with the proposal on the region's boundary (the prediction held): it grows.
+   This is the ratio test of classic trust-region methods (Nocedal and Wright, Alg. 4.1)
+   made noise-aware: with 10 trials per batch the plain ratio of actual to predicted
+   improvement is mostly noise.
 
-       rho = (R_bar - U_hat(start)) / (U_hat(proposal) - U_hat(start)),
+3. **A global step where the local one is exhausted.**  When the local step's lower bound
+   gains less than ``explore_below`` standard errors over its start (and the GP expects an
+   improvement of at least ``explore_ei`` standard errors; default 0), the proposal is the
+   maximiser of expected improvement under a Gaussian process over the past policies'
+   mean returns (:mod:`isps_ros.surrogate`; a kernel over policies as in Wilson, Fern and
+   Tadepalli, JMLR 2014), searched in a box around the GP's best policy whose side
+   (``gp_region``, a fraction of the box :func:`~isps_ros.surrogate.search_box`) doubles
+   after a step that beat the best mean so far and halves after two that did not
+   (TuRBO, Eriksson et al. 2019).  Every trial of such a step joins the memory and the
+   importance-sampled search like any other.
 
-   the ratio of actual to predicted improvement of classic trust-region methods
-   (Nocedal and Wright, Alg. 4.1).  rho < ``tr_eta_low``: the region shrinks (the
-   threshold is multiplied by ``tr_factor``, up to ``tr_max_fraction`` of the memory);
-   rho > ``tr_eta_high`` with the proposal on the region's boundary: it grows (the
-   threshold is divided by ``tr_factor``, down to ``tr_min_ess``).
-
-The state of the trust region (its threshold and the last proposal's prediction) is in
-every proposal's diagnostics, hence in the progress messages of a bag; :meth:`restore`
-takes it back on resume.
+The final policy (:meth:`recommend`, what the run hands over) is never a global step: it
+is the local search's best lower bound.  The trust region's state is in every proposal's
+diagnostics, hence in the progress messages of a bag; :meth:`restore` takes it back on
+resume.  The global step's random numbers come from ``np.random.default_rng([seed, J])``
+(J = policies in memory), so given the memory and that state a proposal is deterministic.
 
 This module never imports rclpy.
 """
@@ -48,7 +60,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from isps_ros.estimators import Estimate
+from isps_ros.estimators import Estimate, log_ess
 from isps_ros.learners.base import Learner, Proposal
 from isps_ros.policies import Policy
 from isps_ros.surrogate import PolicyGP, search_box
@@ -58,14 +70,11 @@ from isps_ros.trial import TrialMemory
 
 @dataclass
 class ISPSConfig(SearchConfig):
-    """Configuration of ``isps``: the search of ``ours`` plus the LCB objective and the trust region.
-
-    ``ess_threshold`` is the trust region's initial radius (absolute ESS).
-    """
+    """Configuration of ``isps``: the search of ``ours`` plus the LCB objective, the KL trust region and the GP step."""
 
     #: ESS every proposal must reach (a floor for the estimate's validity; the trust region is the KL ball)
     ess_threshold: float = 2.0
-    #: pessimism: the objective is U_hat - lcb_lambda * s(theta) / sqrt(ESS) (s: per-trial return noise)
+    #: pessimism: the objective is U_hat - lcb_lambda * se(theta) (Estimate.se, a standard error of U_hat)
     lcb_lambda: float = 1.0
     #: initial trust-region radius: trajectory KL divergence from the ascent's start, in nats
     tr_radius: float = 1.0
@@ -79,6 +88,8 @@ class ISPSConfig(SearchConfig):
     tr_z: float = 2.0
     #: take a global step (GP expected improvement) when the local step's LCB gain is below this many standard errors
     explore_below: float = 1.0
+    #: ... and only when the GP's expected improvement there is at least this many standard errors (0: always)
+    explore_ei: float = 0.0
     #: the global step's box: the testbed's pool box widened this many times (see isps_ros.surrogate.search_box)
     box_scale: float = 2.0
     #: initial side of the global step's own trust region (TuRBO): a box around the incumbent, as a fraction of the box
@@ -105,8 +116,7 @@ class ISPSConfig(SearchConfig):
 class PessimisticSearch(ESSSearch):
     """:class:`ESSSearch` on LCB(theta) in a KL trust region around each ascent's start.
 
-    The objective is LCB(theta) = U_hat - lambda * s(theta) / sqrt(ESS) (module
-    docstring); a step is admissible when ESS(theta) >= the configured floor **and**
+    The objective is LCB(theta) = U_hat - lcb_lambda * se(theta) (module docstring); a step is admissible when ESS(theta) >= the configured floor **and**
     the trajectory KL divergence from the start, estimated on the start policy's own
     trials,
 
@@ -121,28 +131,21 @@ class PessimisticSearch(ESSSearch):
         #: the trust-region radius in nats (set by the learner before each search)
         self.radius = float(config.tr_radius)
         self._centre: tuple[np.ndarray, np.ndarray] | None = None  # (trial rows, their log w at the start)
-        #: KL from the start of the last admissible point checked, per ascent
-        self.last_divergence = 0.0
 
     def objective(self, e: Estimate) -> np.ndarray:
         with np.errstate(divide="ignore"):
             return e.u_hat - self.config.lcb_lambda * e.se
 
     def divergence(self, est, theta: np.ndarray) -> float:
-        """D(theta) from the current ascent's start (nats), and ESS(theta)."""
+        """D(theta) from the current ascent's start (nats), and the log weights log w(theta) of shape (N,)."""
         log_w = est.log_weights(theta)
         rows, log_w0 = self._centre
         return float(np.mean(log_w0 - log_w[rows])), log_w
 
     def admissible(self, est, theta, thr) -> bool:
-        from isps_ros.estimators import log_ess
-
         est.ess_checks += 1
         d, log_w = self.divergence(est, theta)
-        if d > self.radius or float(np.exp(log_ess(log_w))) < thr:
-            return False
-        self.last_divergence = d
-        return True
+        return d <= self.radius and float(np.exp(log_ess(log_w))) >= thr
 
     def _ascend(self, est, theta, u, ess, thr, evals0):
         theta = np.asarray(theta, dtype=float)
@@ -152,7 +155,6 @@ class PessimisticSearch(ESSSearch):
         if rows.size == 0:  # not a past policy: its neighbourhood is measured on every trial
             rows = np.arange(memory.n_trials)
         self._centre = (rows, est.log_weights(theta)[rows])
-        self.last_divergence = 0.0
         return super()._ascend(est, theta, u, ess, thr, evals0)
 
 
@@ -234,7 +236,8 @@ class TrustRegionISPSLearner(Learner):
 
     # ------------------------------------------------------------------ proposals
     def propose(self, memory: TrialMemory) -> Proposal:
-        """The local step if its lower bound gains at least ``explore_below`` standard errors, else the GP step."""
+        """The local step, unless its lower bound gains less than ``explore_below`` standard errors
+        and the GP expects at least ``explore_ei`` standard errors of improvement: then the GP step."""
         self._calibrate(memory)
         self._calibrate_region(memory)
         self.search.radius = self.radius
@@ -247,18 +250,20 @@ class TrustRegionISPSLearner(Learner):
                   "gp_region": self.region, "gp_failures": float(self._failures)})
         if self.last_calibration is not None:
             d["realised_last"], d["tr_z"] = self.last_calibration
-        if gain >= self.config.explore_below * se0 or memory.n_trials < 2:
-            div = float(self.search.divergence(est, result.theta)[0]) if result.inner_iterations else 0.0
-            self._last = (np.array(result.theta), float(result.u_hat), div)
-            d.update({"global_step": 0.0, "predicted": float(result.u_hat), "tr_divergence": div})
-            return Proposal(result.theta, self.config.trials_per_iteration, d)
-        theta, predicted, ei = self._global_step(memory)
-        best = float(np.max(self.policy_means(memory)[1]))
-        self._last, self._last_global = None, (np.array(theta), best)
-        e = est.evaluate(theta)
-        d.update({"global_step": 1.0, "predicted": predicted, "gp_ei": ei, "gp_best_before": best,
-                  "u_hat": float(e.u_hat[0]), "ess": float(e.ess[0]), "tr_divergence": float("nan")})
-        return Proposal(theta, self.config.trials_per_iteration, d)
+        if not gain >= self.config.explore_below * se0 and memory.n_trials >= 2:
+            theta, predicted, ei = self._global_step(memory)
+            d.update({"gp_predicted": predicted, "gp_ei": ei})
+            if ei >= self.config.explore_ei * se0:
+                best = float(np.max(self.policy_means(memory)[1]))
+                self._last, self._last_global = None, (np.array(theta), best)
+                e = est.evaluate(theta)
+                d.update({"global_step": 1.0, "predicted": predicted, "gp_best_before": best,
+                          "u_hat": float(e.u_hat[0]), "ess": float(e.ess[0]), "tr_divergence": float("nan")})
+                return Proposal(theta, self.config.trials_per_iteration, d)
+        div = float(self.search.divergence(est, result.theta)[0]) if result.inner_iterations else 0.0
+        self._last = (np.array(result.theta), float(result.u_hat), div)
+        d.update({"global_step": 0.0, "predicted": float(result.u_hat), "tr_divergence": div})
+        return Proposal(result.theta, self.config.trials_per_iteration, d)
 
     def recommend(self, memory: TrialMemory) -> Proposal:
         """The final policy: the local search's answer (the best lower bound), never an exploratory step."""

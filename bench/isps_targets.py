@@ -1,0 +1,122 @@
+"""Issue 11's targets, measured on a reproduction grid: isps against bo, cmaes, gp, ours, ps+m.
+
+Reads every run CSV in ``--out`` (``isps reproduce --algorithm isps ours bo ps+m cmaes gp
+--seed 0 1 --out runs/reproduce``) and prints Markdown for docs/results.md:
+
+* the mean return at 100, 250 and 500 trials (the mean of the 5 iterations ending there;
+  LQR: the closed-form return of the policies run, and its gap to U*), mean ± s.e. over
+  every (initial policy, seed) run;
+* paired differences isps - X at 500 trials over the same (initial policy, seed) runs:
+  mean ± paired s.e., and how many runs isps wins;
+* the runs in which isps ended below its initial policy: the last 5 iterations' mean
+  against the first iteration's, beyond 2 standard errors of that difference;
+* calibration: the mean of predicted - realised per run, against the standard error of
+  one iteration's realised mean.
+
+    python bench/isps_targets.py --out runs/reproduce
+"""
+from __future__ import annotations
+
+import argparse
+import math
+from pathlib import Path
+
+import numpy as np
+
+from isps_ros import experiment as ex
+from isps_ros.session import calibration
+from isps_ros.testbeds.lqr import lqr_optimal_return
+
+COMPARATORS = ("bo", "cmaes", "gp", "ours", "ps+m")
+AT = (100, 250, 500)
+WINDOW = 5
+
+
+def load(out: str) -> dict:
+    """(testbed, algorithm) -> {(initial_policy, seed): rows}."""
+    runs: dict = {}
+    for p in sorted(Path(out).glob("*__*__p*__s*.csv")):
+        rows, meta = ex.read_run(p)
+        runs.setdefault((meta["testbed"], meta["algorithm"]), {})[(meta["initial_policy"], meta["seed"])] = rows
+    return runs
+
+
+def value(rows: list[dict], trials: int, key: str) -> float:
+    """Mean of ``key`` over the WINDOW iterations ending at ``trials`` trials."""
+    end = next(i for i, r in enumerate(rows) if r["trials"] >= trials)
+    return float(np.mean([r[key] for r in rows[max(0, end - WINDOW + 1): end + 1]]))
+
+
+def fmt(m: float, se: float = math.nan) -> str:
+    f = (lambda v: f"{v:.4g}" if abs(v) < 1e5 else f"{v:.3g}")
+    return f(m) if not math.isfinite(se) else f"{f(m)} ± {f(se)}"
+
+
+def mean_se(v) -> tuple[float, float]:
+    v = np.asarray(v, dtype=float)
+    return float(v.mean()), float(v.std(ddof=1) / math.sqrt(v.size)) if v.size > 1 else math.nan
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--out", default="runs/reproduce")
+    a = ap.parse_args(argv)
+    runs = load(a.out)
+    testbeds = [tb for tb in ("lqr", "cartpole", "mountain_car", "acrobot") if (tb, "isps") in runs]
+    for tb in testbeds:
+        key = "true_return" if tb == "lqr" else "mean_return"
+        algs = ["isps"] + [c for c in COMPARATORS if (tb, c) in runs]
+        n = len(runs[(tb, "isps")])
+        print(f"\n### {tb}: mean return at 100 / 250 / 500 trials ({'closed form; ' if tb == 'lqr' else ''}"
+              f"mean ± s.e. over {n} runs: 10 pool policies x 2 seeds)\n")
+        head = "| algorithm | initial | " + " | ".join(f"{t} trials" for t in AT)
+        if tb == "lqr":
+            head += " | " + " | ".join(f"gap to U* at {t}" for t in AT)
+        print(head + " |")
+        print("|" + "---|" * (2 + len(AT) * (2 if tb == "lqr" else 1)))
+        opt = lqr_optimal_return() if tb == "lqr" else None
+        for alg in algs:
+            r = runs[(tb, alg)]
+            cells = [fmt(*mean_se([rows[0][key] for rows in r.values()]))]
+            means = []
+            for t in AT:
+                m, se = mean_se([value(rows, t, key) for rows in r.values()])
+                means.append(m)
+                cells.append(fmt(m, se))
+            if opt is not None:
+                cells += [f"{100 * (opt - m) / abs(opt):.2f}%" for m in means]
+            print(f"| {alg} | " + " | ".join(cells) + " |")
+        print(f"\npaired at 500 trials, isps - X over the same (initial policy, seed) runs:\n")
+        print("| X | isps - X | isps better in |")
+        print("|---|---|---|")
+        for c in algs[1:]:
+            keys = sorted(set(runs[(tb, "isps")]) & set(runs[(tb, c)]))
+            d = [value(runs[(tb, "isps")][k], 500, key) - value(runs[(tb, c)][k], 500, key) for k in keys]
+            m, se = mean_se(d)
+            print(f"| {c} | {fmt(m, se)} | {int(np.sum(np.array(d) > 0))}/{len(d)} |")
+        worse = []
+        for (k, s), rows in sorted(runs[(tb, "isps")].items()):
+            first, last = rows[0], rows[-WINDOW:]
+            diff = np.mean([r["mean_return"] for r in last]) - first["mean_return"]
+            se = math.sqrt(first["return_se"] ** 2 + np.mean([r["return_se"] ** 2 for r in last]) / WINDOW)
+            if diff < -2 * se:
+                worse.append(f"p{k} s{s}: {first['mean_return']:.4g} -> {np.mean([r['mean_return'] for r in last]):.4g}")
+        print(f"\nisps ended below its initial policy (last {WINDOW} iterations vs the first, beyond 2 s.e.) in "
+              f"{len(worse)}/{n} runs" + (": " + "; ".join(worse) if worse else ""))
+        print(f"\ncalibration (mean over iterations 2-50 of predicted - realised, per run; mean ± s.e. over runs):\n")
+        print("| algorithm | optimism | s.e. of one iteration's realised mean | within 1 s.e. |")
+        print("|---|---|---|---|")
+        for alg in algs:
+            r = runs[(tb, alg)]
+            if "predicted" not in next(iter(r.values()))[0]:
+                continue
+            opt_run = [calibration([x["predicted"] for x in rows], [x["mean_return"] for x in rows])["optimism"]
+                       for rows in r.values()]
+            m, se = mean_se(opt_run)
+            rse = float(np.nanmean([x["return_se"] for rows in r.values() for x in rows]))
+            print(f"| {alg} | {fmt(m, se)} | {rse:.3g} | {'yes' if abs(m) <= rse else 'no'} |")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
