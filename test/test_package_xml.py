@@ -25,11 +25,12 @@ DECLARED = {
     "gymnasium": ("exec_depend", "python3-gymnasium-pip"),
     "pytest": ("test_depend", "python3-pytest"),
     "matplotlib": ("test_depend", "python3-matplotlib"),
+    "hypothesis": ("test_depend", "python3-hypothesis"),
 }
 #: imported, but without a rosdep key: installed by the README's pip line (and setup.py)
 PYPI_ONLY = {"rosbags", "cma", "mujoco", "skopt"}
 #: our own top-level packages and test helpers
-LOCAL = {"isps_ros", "sim_nodes", "toy", "gym_policies", "test_learners", "conftest"}
+LOCAL = {"isps_ros", "sim_nodes", "toy", "gym_policies", "test_learners", "test_reliability", "conftest"}
 
 
 def _imports():

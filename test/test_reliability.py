@@ -254,9 +254,9 @@ def test_simulator_killed_mid_episode(tmp_path, env):
 # --------------------------------------------------------------------------------------
 
 
-def _session(iterations, M, seed=0):
-    return LearnerSession(RunConfig(testbed="lqr", algorithm="ours", iterations=iterations, seed=seed),
-                          make_config("ours", trials_per_iteration=M))
+def _session(iterations, M, seed=0, algorithm="ours"):
+    return LearnerSession(RunConfig(testbed="lqr", algorithm=algorithm, iterations=iterations, seed=seed),
+                          make_config(algorithm, trials_per_iteration=M))
 
 
 def test_learner_kill_9_resumes(tmp_path, env):
@@ -306,7 +306,8 @@ def test_learner_kill_9_resumes(tmp_path, env):
     assert final2["iterations_restored"] == expect_done
 
     # the resumed learner's first proposal == the in-process session's on the same memory
-    s = _session(iterations, M)
+    # (the node's default learner, isps, takes its trust-region state back from the bag)
+    s = _session(iterations, M, algorithm="isps")
     s.restore([killed])
     first = s.start().announcements[0]
     restored_ids = {p.policy_id for p in killed.policies}
@@ -315,7 +316,7 @@ def test_learner_kill_9_resumes(tmp_path, env):
     np.testing.assert_array_equal(new[0].theta, first.theta)
     # and the memory before the kill is a prefix of the uninterrupted run's (one simulator, same seeds)
     sess = []
-    run_in_process("lqr", "ours", iterations=iterations, trials_per_iteration=M, seed=0, sim_seed=3,
+    run_in_process("lqr", "isps", iterations=iterations, trials_per_iteration=M, seed=0, sim_seed=3,
                    sim_name="sim_lqr", session_out=sess)
     assert all(same_trial(a, b) for a, b in zip(killed.trials, sess[0].memory.trials))
     # the sim survived the learner: it ran the resumed learner's policies

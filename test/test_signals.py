@@ -25,7 +25,7 @@ STOP_WITHIN = 2.0  # seconds, the issue's bound
 _domains = itertools.count()
 
 NODES = {
-    "learner": ({"testbed": "cartpole", "iterations": 3}, "learner ours on cartpole"),
+    "learner": ({"testbed": "cartpole", "iterations": 3}, "learner isps on cartpole"),
     "cartpole_sim": ({"seed": 1}, "waiting for /isps/policy"),
     "gym_sim": ({"env_id": "InvertedPendulum-v5", "gym_horizon": 50}, "waiting for /isps/policy"),
 }
