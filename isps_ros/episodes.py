@@ -218,7 +218,7 @@ class Outbox:
             self._ledger.write(line + "\n")
 
     def add(self, trial_id: str, msg, digest: str = "") -> None:
-        """Keep a finished trial (its message, and :func:`wire.message_digest` of its bytes) until acknowledged.
+        """Keep a finished trial (its message, and :func:`wire.message_digest` of its content) until acknowledged.
 
         It is due at once.
         """

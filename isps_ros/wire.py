@@ -1125,11 +1125,30 @@ def ack_verdict_ok(verdict: str) -> bool:
     return verdict in (ACK_ACCEPTED, ACK_RECORDED)
 
 
-def message_digest(raw: bytes) -> str:
-    """16 hex digits (BLAKE2b, 8 bytes) of a serialized message: ties an acknowledgement to its content."""
+def message_digest(raw_or_msg) -> str:
+    """16 hex digits (BLAKE2b, 8 bytes) of a trial message's content: ties an acknowledgement to it.
+
+    The content is the layout (every dimension's label, size and stride), ``data_offset``
+    and the float64 data, not the CDR bytes: rclpy leaves the alignment padding of a
+    serialized message uninitialised, so two serializations of one message -- the
+    simulator's when it keeps a trial, the one published -- can differ in their padding.
+    ``raw_or_msg`` is a ``Float64MultiArray`` or its CDR bytes; bytes that do not
+    deserialize as one are hashed as they are (their verdict is a refusal anyway).
+    """
     import hashlib
 
-    return hashlib.blake2b(bytes(raw), digest_size=8).hexdigest()
+    msg = raw_or_msg
+    if isinstance(raw_or_msg, (bytes, bytearray, memoryview)):
+        try:
+            msg = deserialize(bytes(raw_or_msg), TOPIC_TYPES[TRIAL_TOPIC])
+        except Exception:  # noqa: BLE001 - not a trial message: its bytes are all there is
+            return hashlib.blake2b(bytes(raw_or_msg), digest_size=8).hexdigest()
+    h = hashlib.blake2b(digest_size=8)
+    for d in msg.layout.dim:
+        h.update(d.label.encode() + b"\0" + int(d.size).to_bytes(4, "little") + int(d.stride).to_bytes(4, "little"))
+    h.update(int(msg.layout.data_offset).to_bytes(4, "little"))
+    h.update(np.asarray(msg.data, dtype="<f8").tobytes())
+    return h.hexdigest()
 
 
 _DIGEST_RE = re.compile(r"^[0-9a-f]{16}$")

@@ -262,7 +262,7 @@ class SimulatorNode(Node):
                 return
             msg = self.source.to_msg(trials[0])
             with self._lock:
-                self.outbox.add(trials[0].trial_id, msg, wire.message_digest(wire.serialize(msg)))
+                self.outbox.add(trials[0].trial_id, msg, wire.message_digest(msg))
 
     def destroy_node(self):
         self._stop.set()

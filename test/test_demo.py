@@ -26,5 +26,7 @@ def test_demo_runs_learner_and_simulator_and_writes_its_outputs(tmp_path):
     final = json.loads((out / "run.final.json").read_text())
     contents = bagmod.read_bag(out / "run.mcap")
     assert final["trials"] == len(contents.trials) == 12 and contents.complete
+    # every trial acknowledged: a simulator whose outbox never empties stops at outbox_size trials
+    assert "outbox: 12 acknowledged, 0 refused, 0 unacknowledged" in (out / "sim.log").read_text()
     png = (out / "learning_curve.png").read_bytes()
     assert png.startswith(b"\x89PNG") and len(png) > 10_000

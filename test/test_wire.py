@@ -316,3 +316,25 @@ def test_qos_profiles():
     assert (q.depth, q.reliability, q.durability) == (1, ReliabilityPolicy.RELIABLE, DurabilityPolicy.TRANSIENT_LOCAL)
     q = wire.qos_profile(wire.TRIAL_TOPIC)
     assert q.reliability == ReliabilityPolicy.RELIABLE and q.depth >= 100
+
+
+def test_message_digest_is_of_the_content_not_the_cdr_padding():
+    # rclpy leaves the alignment padding of a serialized message uninitialised: a cartpole trial
+    # kept by the simulator and the copy it published differed only there, every acknowledgement
+    # was ignored and the outbox filled (demo stalled at 100 trials)
+    from isps_ros.episodes import EpisodeSource
+    from isps_ros.testbeds.pool import initial_policy_pool
+
+    src = EpisodeSource("cartpole", "sim_cartpole", 1)
+    theta = initial_policy_pool("cartpole", n=1)[0]
+    src.on_policy(wire.PolicyAnnouncement("p0000", theta, list(src.testbed.policy.param_names), "cartpole", 1, 1, 0, 1))
+    msg = src.to_msg(src.run_episodes(1)[0])
+    raw = bytearray(wire.serialize(msg))
+    label = msg.layout.dim[0].label.encode()
+    at = bytes(raw).index(label + b"\0") + len(label) + 1  # first byte after the label's terminator
+    pad = (-at) % 4
+    assert pad, "the label needs padding for this test"
+    raw[at:at + pad] = b"\xaa" * pad
+    assert wire.message_digest(bytes(raw)) == wire.message_digest(msg) == wire.message_digest(wire.serialize(msg))
+    raw[-1] ^= 0x01  # a data byte: another trial
+    assert wire.message_digest(bytes(raw)) != wire.message_digest(msg)
