@@ -32,11 +32,13 @@ AT = (100, 250, 500)
 WINDOW = 5
 
 
-def load(out: str) -> dict:
-    """(testbed, algorithm) -> {(initial_policy, seed): rows}."""
+def load(out: str, seeds=None) -> dict:
+    """(testbed, algorithm) -> {(initial_policy, seed): rows} (only ``seeds`` if given)."""
     runs: dict = {}
     for p in sorted(Path(out).glob("*__*__p*__s*.csv")):
         rows, meta = ex.read_run(p)
+        if seeds is not None and meta["seed"] not in seeds:
+            continue
         runs.setdefault((meta["testbed"], meta["algorithm"]), {})[(meta["initial_policy"], meta["seed"])] = rows
     return runs
 
@@ -60,15 +62,16 @@ def mean_se(v) -> tuple[float, float]:
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--out", default="runs/reproduce")
+    ap.add_argument("--seed", type=int, nargs="+", help="only the runs of these learner seeds (default all)")
     a = ap.parse_args(argv)
-    runs = load(a.out)
+    runs = load(a.out, a.seed)
     testbeds = [tb for tb in ("lqr", "cartpole", "mountain_car", "acrobot") if (tb, "isps") in runs]
     for tb in testbeds:
         key = "true_return" if tb == "lqr" else "mean_return"
         algs = ["isps"] + [c for c in COMPARATORS if (tb, c) in runs]
         n = len(runs[(tb, "isps")])
         print(f"\n### {tb}: mean return at 100 / 250 / 500 trials ({'closed form; ' if tb == 'lqr' else ''}"
-              f"mean ± s.e. over {n} runs: 10 pool policies x 2 seeds)\n")
+              f"mean ± s.e. over {n} runs of (pool policy, seed))\n")
         head = "| algorithm | initial | " + " | ".join(f"{t} trials" for t in AT)
         if tb == "lqr":
             head += " | " + " | ".join(f"gap to U* at {t}" for t in AT)

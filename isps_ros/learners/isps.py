@@ -166,7 +166,8 @@ class TrustRegionISPSLearner(Learner):
     policy : Policy
     config : ISPSConfig
     rng : numpy.random.Generator
-        Unused: the search is deterministic given the memory and the trust-region state.
+        One integer is drawn from it at construction: the seed of the GP step's generator.
+        Given the memory, that seed and the trust-region state, a proposal is deterministic.
     """
 
     config_class = ISPSConfig
@@ -182,7 +183,7 @@ class TrustRegionISPSLearner(Learner):
         self._last_global: tuple[np.ndarray, float] | None = None
         #: the trust region's current radius (nats of trajectory KL)
         self.radius = float(config.tr_radius)
-        #: the last proposal: theta, U_hat predicted, KL from its start, U_hat of the start
+        #: the last local proposal: theta, the U_hat predicted for it, its KL from the ascent's start
         self._last: tuple[np.ndarray, float, float] | None = None
         #: the last calibration: (realised mean, z score) or None
         self.last_calibration: tuple[float, float] | None = None
