@@ -113,7 +113,7 @@ def plot_panel(summary: list[dict], panel: Panel, path: Path) -> Path | None:
         ax.set_ylabel("mean return")
     ax.set_xlabel("number of trials")
     runs = "/".join(str(n) for n in sorted(n_runs))
-    ax.set_title(f"{panel.title}\nmean ± s.e. over {runs} initial policies", fontsize=10)
+    ax.set_title(f"{panel.title}\nmean ± s.e. over {runs} runs (initial policies x seeds)", fontsize=10)
     ax.grid(True, alpha=0.3)
     ax.legend(fontsize=8, loc="best", ncol=2 if len(algs) > 4 else 1, framealpha=0.85)
     fig.tight_layout()
