@@ -106,8 +106,10 @@ def propose_ratio(testbed: str, n_trials: int = 500, repeats: int = 5) -> dict:
             last[a] = lr.propose(mem)
             times[a].append(time.perf_counter() - t0)
     med = {a: float(np.median(t)) for a, t in times.items()}
+    d = {a: p.diagnostics for a, p in last.items()}
     return {"ours": med["ours"], "isps": med["isps"], "ratio": med["isps"] / med["ours"],
-            "global_step": last["isps"].diagnostics.get("global_step", 0.0)}
+            "global_step": d["isps"].get("global_step", 0.0),
+            "steps": {a: (int(d[a]["inner_iterations"]), int(d[a]["evaluations"])) for a in d}}
 
 
 def cache_gain(n_trials, horizon, per_policy=10):
@@ -134,11 +136,14 @@ def main(argv=None):
     args = ap.parse_args(argv)
     print(f"machine: {platform.processor() or platform.machine()}, python {platform.python_version()}, numpy {np.__version__}")
     print()
-    print("| memory | N trials | ours propose (s, median of 5) | isps propose (s) | isps / ours | isps took a GP step |")
-    print("|---|---|---|---|---|---|")
+    print("| memory | N trials | ours propose (s, median of 5) | isps propose (s) | isps / ours | "
+          "accepted steps / U_hat evaluations: ours, isps | isps took a GP step |")
+    print("|---|---|---|---|---|---|---|")
     for tb in (["acrobot"] if args.quick or args.isps else ["cartpole", "acrobot"]):
         r = propose_ratio(tb)
-        print(f"| {tb} | 500 | {r['ours']:.3f} | {r['isps']:.3f} | {r['ratio']:.2f} | {'yes' if r['global_step'] else 'no'} |")
+        st = r["steps"]
+        print(f"| {tb} | 500 | {r['ours']:.3f} | {r['isps']:.3f} | {r['ratio']:.2f} | "
+              f"{st['ours'][0]} / {st['ours'][1]}, {st['isps'][0]} / {st['isps'][1]} | {'yes' if r['global_step'] else 'no'} |")
     print()
     if args.isps:
         return

@@ -3,7 +3,8 @@
 Reads every run CSV in ``--out`` (``isps reproduce --algorithm isps ours bo ps+m cmaes gp
 --seed 0 1 --out runs/reproduce``) and prints Markdown for docs/results.md:
 
-* the mean return at 100, 250 and 500 trials (the mean of the 5 iterations ending there;
+* the grid's worker time from the runs' JSON sidecars;
+* the mean return at 100, 200, 250 and 500 trials (the mean of the 5 iterations ending there;
   LQR: the closed-form return of the policies run, and its gap to U*), mean ± s.e. over
   every (initial policy, seed) run;
 * paired differences isps - X at 500 trials over the same (initial policy, seed) runs:
@@ -14,6 +15,7 @@ Reads every run CSV in ``--out`` (``isps reproduce --algorithm isps ours bo ps+m
   one iteration's realised mean.
 
     python bench/isps_targets.py --out runs/reproduce
+    python bench/isps_targets.py --out runs/reproduce --seed 0 --window 1   # seed 0, single iterations
 """
 from __future__ import annotations
 
@@ -28,8 +30,24 @@ from isps_ros.session import calibration
 from isps_ros.testbeds.lqr import lqr_optimal_return
 
 COMPARATORS = ("bo", "cmaes", "gp", "ours", "ps+m")
-AT = (100, 250, 500)
-WINDOW = 5
+AT = (100, 200, 250, 500)
+
+
+def wall_times(out: str) -> str:
+    """Worker seconds of the grid from the runs' JSON sidecars: in all, per testbed, per acrobot run."""
+    import json
+
+    t: dict = {}
+    for p in Path(out).glob("*__*__p*__s*.json"):
+        m = json.loads(p.read_text())
+        t.setdefault((m["testbed"], m["algorithm"]), []).append(m["wall_time_s"])
+    total = sum(sum(v) for v in t.values())
+    lines = [f"{sum(len(v) for v in t.values())} runs, {total:.0f} worker-seconds = {total / 120:.1f} min on 2 workers"]
+    for tb in sorted({k[0] for k in t}):
+        per = {a: float(np.mean(v)) for (b, a), v in t.items() if b == tb}
+        lines.append(f"  {tb}: {sum(sum(v) for (b, _), v in t.items() if b == tb):.0f} s; mean per run: "
+                     + ", ".join(f"{a} {x:.0f} s" for a, x in sorted(per.items(), key=lambda kv: -kv[1])))
+    return "\n".join(lines)
 
 
 def load(out: str, seeds=None) -> dict:
@@ -43,10 +61,14 @@ def load(out: str, seeds=None) -> dict:
     return runs
 
 
-def value(rows: list[dict], trials: int, key: str) -> float:
-    """Mean of ``key`` over the WINDOW iterations ending at ``trials`` trials."""
+WINDOW = 5
+
+
+def value(rows: list[dict], trials: int, key: str, window: int | None = None) -> float:
+    """Mean of ``key`` over the ``window`` (default WINDOW) iterations ending at ``trials`` trials."""
+    window = WINDOW if window is None else window
     end = next(i for i, r in enumerate(rows) if r["trials"] >= trials)
-    return float(np.mean([r[key] for r in rows[max(0, end - WINDOW + 1): end + 1]]))
+    return float(np.mean([r[key] for r in rows[max(0, end - window + 1): end + 1]]))
 
 
 def fmt(m: float, se: float = math.nan) -> str:
@@ -63,14 +85,17 @@ def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--out", default="runs/reproduce")
     ap.add_argument("--seed", type=int, nargs="+", help="only the runs of these learner seeds (default all)")
+    ap.add_argument("--window", type=int, default=WINDOW,
+                    help="iterations averaged for the value at a trial count (default 5; 1: that iteration alone)")
     a = ap.parse_args(argv)
     runs = load(a.out, a.seed)
+    print(wall_times(a.out))
     testbeds = [tb for tb in ("lqr", "cartpole", "mountain_car", "acrobot") if (tb, "isps") in runs]
     for tb in testbeds:
         key = "true_return" if tb == "lqr" else "mean_return"
         algs = ["isps"] + [c for c in COMPARATORS if (tb, c) in runs]
         n = len(runs[(tb, "isps")])
-        print(f"\n### {tb}: mean return at 100 / 250 / 500 trials ({'closed form; ' if tb == 'lqr' else ''}"
+        print(f"\n#### {tb}: mean return at 100 / 200 / 250 / 500 trials ({'closed form; ' if tb == 'lqr' else ''}"
               f"mean ± s.e. over {n} runs of (pool policy, seed))\n")
         head = "| algorithm | initial | " + " | ".join(f"{t} trials" for t in AT)
         if tb == "lqr":
@@ -83,7 +108,7 @@ def main(argv=None) -> int:
             cells = [fmt(*mean_se([rows[0][key] for rows in r.values()]))]
             means = []
             for t in AT:
-                m, se = mean_se([value(rows, t, key) for rows in r.values()])
+                m, se = mean_se([value(rows, t, key, a.window) for rows in r.values()])
                 means.append(m)
                 cells.append(fmt(m, se))
             if opt is not None:
@@ -94,7 +119,7 @@ def main(argv=None) -> int:
         print("|---|---|---|")
         for c in algs[1:]:
             keys = sorted(set(runs[(tb, "isps")]) & set(runs[(tb, c)]))
-            d = [value(runs[(tb, "isps")][k], 500, key) - value(runs[(tb, c)][k], 500, key) for k in keys]
+            d = [value(runs[(tb, "isps")][k], 500, key, a.window) - value(runs[(tb, c)][k], 500, key, a.window) for k in keys]
             m, se = mean_se(d)
             print(f"| {c} | {fmt(m, se)} | {int(np.sum(np.array(d) > 0))}/{len(d)} |")
         worse = []
