@@ -202,6 +202,18 @@ class ESSSearch:
         """May the ascent step to ``theta``?  Ours: ESS(theta) >= thr (the ESS search region)."""
         return thr <= 0 or float(est.ess(theta)) >= thr
 
+    def precondition(self, g: np.ndarray) -> np.ndarray:
+        """The step direction d from the gradient g (shape (n,)); ours: g itself (steepest ascent)."""
+        return g
+
+    def first_step(self, g: np.ndarray, d: np.ndarray, slope: float) -> float:
+        """The first trial step size a (the step is a * d) of a line search; ours: ``initial_step`` parameter units."""
+        return self.config.initial_step / float(np.linalg.norm(d))
+
+    def stop_after_step(self) -> bool:
+        """Called after each accepted step: end the ascent there?  Ours: no (only the stopping rules above)."""
+        return False
+
     def candidates(self, memory: TrialMemory) -> np.ndarray:
         """Candidate starting points, shape (C, n): all past policies, or the last one."""
         thetas = memory.policy_thetas
@@ -289,18 +301,23 @@ class ESSSearch:
                 return theta, u, ess, it, "non_finite_gradient", rejections, path
             if gnorm <= cfg.grad_tol:
                 return theta, u, ess, it, "gradient_tolerance", rejections, path
-            a = cfg.initial_step / gnorm if alpha is None else alpha / cfg.armijo_beta
-            a = min(a, cfg.initial_step / gnorm * 2**10)
+            d = self.precondition(g)
+            slope = gnorm**2 if d is g else float(g @ d)  # the directional derivative g.d
+            if not slope > 0:
+                return theta, u, ess, it, "non_ascent_direction", rejections, path
+            a0 = self.first_step(g, d, slope)
+            a = a0 if alpha is None else alpha / cfg.armijo_beta
+            a = min(a, a0 * 2**10)
             accepted = False
             for _ in range(cfg.max_backtracks):
-                trial = theta + a * g
+                trial = theta + a * d
                 if not self.admissible(est, trial, thr):  # cheap: no baseline
                     rejections += 1
                     a *= cfg.armijo_beta
                     continue
                 e = est.evaluate(trial)
                 u_new, ess_new = float(self.objective(e)[0]), float(e.ess[0])
-                if np.isfinite(u_new) and u_new >= u + cfg.armijo_c * a * gnorm**2:
+                if np.isfinite(u_new) and u_new >= u + cfg.armijo_c * a * slope:
                     accepted = True
                     break
                 a *= cfg.armijo_beta
@@ -311,4 +328,6 @@ class ESSSearch:
             path.append(theta.copy())
             if improvement <= cfg.ftol * max(1.0, abs(u)):
                 return theta, u, ess, it + 1, "ftol", rejections, path
+            if self.stop_after_step():
+                return theta, u, ess, it + 1, "region_boundary", rejections, path
         return theta, u, ess, cfg.max_inner_iterations, reason, rejections, path

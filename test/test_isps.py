@@ -89,18 +89,97 @@ def test_standard_error_moves_with_the_rewards_scale_not_their_shift():
 # -- the trust region ----------------------------------------------------------------------------
 
 
+START = np.array([0.2, np.log(0.5)])  # the bandit policy N(0.2, 0.5^2)
+
+
+def _bandit_search(n, seed, T=3, **overrides):
+    """A PessimisticSearch over n T-step trials of START, centred there."""
+    mem = memory_from([START], n, np.random.default_rng(seed), T=T)
+    search = PessimisticSearch(POLICY, make_config("isps", **overrides))
+    est = search.estimator(mem)
+    search.centre_at(est, START)
+    return search, est
+
+
 def test_divergence_is_the_monte_carlo_kl_of_the_gaussian_policy():
     # bandit policy N(k, sigma^2), T steps: KL(P_start || P_theta) = T * KL of one step
-    T, n = 3, 4000
-    start = np.array([0.2, np.log(0.5)])
-    mem = memory_from([start], n, np.random.default_rng(0), T=T)
-    search = PessimisticSearch(POLICY, make_config("isps"))
-    est = search.estimator(mem)
-    search._centre = (np.arange(n), est.log_weights(start))
+    T = 3
+    search, est = _bandit_search(4000, 0, T)
     theta = np.array([0.5, np.log(0.7)])
     s0, s1 = 0.5, 0.7
     kl = T * (np.log(s1 / s0) + (s0**2 + (0.2 - 0.5) ** 2) / (2 * s1**2) - 0.5)
     assert search.divergence(est, theta)[0] == pytest.approx(kl, rel=0.05)
+
+
+def test_fisher_is_the_gaussian_policy_fisher_times_the_horizon():
+    # N(k, sigma^2) with theta = (k, log sigma): per-step Fisher diag(1 / sigma^2, 2); T steps: T times that
+    # (Monte-Carlo s.d. with 20,000 trials: 1.5% on the diagonal, 0.08 off it)
+    T, n = 3, 20000
+    search, est = _bandit_search(n, 0, T)
+    F = search.fisher(est, START, np.arange(n))
+    np.testing.assert_allclose(np.diag(F), T * np.array([1 / 0.5**2, 2.0]), rtol=0.05)
+    assert abs(F[0, 1]) < 0.3
+
+
+@pytest.mark.parametrize("radius", [0.01, 0.05])
+def test_natural_first_step_lands_on_the_kl_boundary(radius):
+    # the first trial step F^-1 g scaled to the quadratic KL radius: its Monte-Carlo KL is about the radius
+    search, est = _bandit_search(4000, 1)
+    search.radius = radius
+    g = np.array([1.0, -3.0])
+    d = search.precondition(g)
+    assert d is not g
+    a = search.first_step(g, d, float(g @ d))
+    assert search.divergence(est, START + a * d)[0] == pytest.approx(radius, rel=0.15)
+    # steepest ascent (tr_metric "gradient") keeps the parameter-unit first step of ours
+    plain = PessimisticSearch(POLICY, make_config("isps", tr_metric="gradient"))
+    assert plain.precondition(g) is g
+    assert plain.first_step(g, g, float(g @ g)) == pytest.approx(1.0 / np.linalg.norm(g))
+
+
+def test_improved_compares_the_best_policy_with_the_first_by_standard_errors():
+    learner = TrustRegionISPSLearner(TB.policy, make_config("isps"), np.random.default_rng(0))
+    start, better = THETA0, lqr_theta(-0.5, 0.3)
+    assert lqr_expected_return(better) > lqr_expected_return(start) + 1
+    assert learner.improved(_lqr_memory([start, better]))
+    assert not learner.improved(_lqr_memory([start, start + 1e-9]))
+    assert not learner.improved(_lqr_memory([better, start]))  # the first policy is the best
+
+
+@pytest.mark.parametrize("gate, improved, ei, global_step", [
+    ("improved", False, 0.0, 1.0),  # not yet improved: every stalled local step becomes a GP step
+    ("improved", True, 0.0, 0.0),   # improved, negligible EI: the local step
+    ("improved", True, 1e3, 1.0),   # improved, large EI: the GP step
+    ("always", False, 0.0, 0.0),
+])
+def test_global_step_gate(monkeypatch, gate, improved, ei, global_step):
+    mem = _lqr_memory([THETA0])
+    cfg = make_config("isps", explore_ei=0.01, explore_gate=gate, explore_below=1e9)  # the local step always stalls
+    learner = TrustRegionISPSLearner(TB.policy, cfg, np.random.default_rng(0))
+    monkeypatch.setattr(learner, "_global_step", lambda m: (np.array(THETA0, float) + 0.1, -1.0, ei, 1.0))
+    monkeypatch.setattr(learner, "improved", lambda m: improved)
+    p = learner.propose(mem)
+    assert p.diagnostics["global_step"] == global_step
+    assert p.diagnostics["improved"] == float(improved)
+
+
+def test_global_steps_stop_after_two_that_made_the_policy_worse_than_its_start(monkeypatch):
+    start, unstable = THETA0, lqr_theta(-1.9, 0.5)  # |A + L| > 1: far worse than the start
+    assert lqr_expected_return(unstable) < lqr_expected_return(start) - 10
+    cfg = make_config("isps", explore_below=1e9)  # the local step always stalls
+    learner = TrustRegionISPSLearner(TB.policy, cfg, np.random.default_rng(0))
+    monkeypatch.setattr(learner, "improved", lambda m: False)
+    mem = _lqr_memory([start])
+    for k in range(2):
+        learner._last_global = (np.array(unstable, float), float(np.mean(mem.returns())))
+        mem = _lqr_memory([start] + [unstable] * (k + 1))
+        p = learner.propose(mem)
+        assert learner.harm == k + 1
+        assert p.diagnostics["gp_harm"] == k + 1
+        assert p.diagnostics["global_step"] == (1.0 if k == 0 else 0.0)
+    fresh = make_learner("isps", TB.policy, np.random.default_rng(0))
+    fresh.restore({"gp_harm": 2.0, "gp_region": 0.1})
+    assert fresh.harm == 2
 
 
 def _learner_with_prediction(predicted, divergence):

@@ -53,7 +53,7 @@ def _search(name, description, **switches):
 
 # The product's learner (isps_ros/learners/isps.py): first, so that it is the default everywhere.
 register(AlgorithmSpec("isps", TrustRegionISPSLearner, ISPSConfig, {},
-                       "the product's learner: ours on a lower confidence bound, in a self-calibrating ESS trust region"))
+                       "the product's learner: ours on a lower confidence bound, natural steps in a self-calibrating KL trust region, GP steps where it stalls"))
 
 # The estimate form is held fixed (weighted per-decision IS) across ours/ps variants so
 # that each ablation changes exactly one of the paper's three components.

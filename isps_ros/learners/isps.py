@@ -26,7 +26,14 @@ and changes three things:
 2. **A trust region that calibrates itself** (:class:`PessimisticSearch`).  Each ascent
    may move at most ``radius`` nats of trajectory KL divergence from its start, estimated
    on the start policy's own trials (the policy's own metric: one radius serves gains of
-   size 1 and of size 200), on top of the ESS floor ``ess_threshold``.  After each batch
+   size 1 and of size 200), on top of the ESS floor ``ess_threshold``.  The ascent steps
+   along the natural gradient F^-1 g (F the trajectory Fisher information at the start,
+   from the start's trials; g the finite-difference gradient of the bound), and its first
+   trial step lands on the quadratic model's KL boundary, a^2 g^T F^-1 g / 2 = radius; the
+   Armijo search backtracks from there (at most ``max_backtracks`` = 5 halvings).  An
+   ascent ends once an accepted step reaches ``tr_boundary`` (a quarter) of the radius:
+   one trust-region step per batch, as in classic trust-region methods and TRPO (Schulman
+   et al. 2015), which is also what makes a search call cheaper than ``ours``'s.  After each batch
    the realised mean return R_bar of the trials just run is compared with the U_hat that
    chose them, in standard errors of R_bar: z = (R_bar - U_hat) / se(R_bar).
    z < -``tr_z`` (the model was trusted too far): the radius shrinks by ``tr_factor``;
@@ -36,15 +43,21 @@ and changes three things:
    improvement is mostly noise.
 
 3. **A global step where the local one is exhausted.**  When the local step's lower bound
-   gains less than ``explore_below`` standard errors over its start (and the GP expects an
-   improvement of at least ``explore_ei`` standard errors; default 0), the proposal is the
+   gains less than ``explore_below`` standard errors over its start, the proposal is the
    maximiser of expected improvement under a Gaussian process over the past policies'
    mean returns (:mod:`isps_ros.surrogate`; a kernel over policies as in Wilson, Fern and
    Tadepalli, JMLR 2014), searched in a box around the GP's best policy whose side
    (``gp_region``, a fraction of the box :func:`~isps_ros.surrogate.search_box`) doubles
    after a step that beat the best mean so far and halves after two that did not
    (TuRBO, Eriksson et al. 2019).  Every trial of such a step joins the memory and the
-   importance-sampled search like any other.
+   importance-sampled search like any other.  Once the run has *improved* -- its best
+   policy's mean return beats its first policy's by ``tr_z`` standard errors -- a global
+   step also needs an expected improvement of at least ``explore_ei`` (0.01) standard
+   errors of U_hat; before that it needs none.  This is how the learner tells "flat and
+   failing" (cartpole's failing pool policies: every trial fails alike, the GP is flat,
+   and only exploring finds the good region) from "flat and good" (near LQR's optimum
+   the GP's expected improvement is 1e-20..1e-70 return units, and a GP step there only
+   spends a batch on a worse policy).
 
 The final policy (:meth:`recommend`, what the run hands over) is never a global step: it
 is the local search's best lower bound.  The trust region's state is in every proposal's
@@ -59,6 +72,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
+from scipy import linalg
 
 from isps_ros.estimators import Estimate, log_ess
 from isps_ros.learners.base import Learner, Proposal
@@ -74,6 +88,8 @@ class ISPSConfig(SearchConfig):
 
     #: ESS every proposal must reach (a floor for the estimate's validity; the trust region is the KL ball)
     ess_threshold: float = 2.0
+    #: Armijo halvings per line search (the first trial step is on the trust region's boundary)
+    max_backtracks: int = 5
     #: pessimism: the objective is U_hat - lcb_lambda * se(theta) (Estimate.se, a standard error of U_hat)
     lcb_lambda: float = 1.0
     #: initial trust-region radius: trajectory KL divergence from the ascent's start, in nats
@@ -88,8 +104,15 @@ class ISPSConfig(SearchConfig):
     tr_z: float = 2.0
     #: take a global step (GP expected improvement) when the local step's LCB gain is below this many standard errors
     explore_below: float = 1.0
-    #: ... and only when the GP's expected improvement there is at least this many standard errors (0: always)
-    explore_ei: float = 0.0
+    #: ... and, once the run has improved on its first policy (explore_gate), only when the GP's expected
+    #: improvement there is at least this many standard errors (0: no gate)
+    explore_ei: float = 0.01
+    #: when the explore_ei gate applies: "improved" (once the best policy's mean beats the first policy's by
+    #: tr_z standard errors; before that, every stalled local step is replaced by a GP step) or "always"
+    explore_gate: str = "improved"
+    #: stop taking global steps once this many of them realised a mean significantly (tr_z standard
+    #: errors) below the first policy's (0: never stop): exploration must not make the robot worse than its start
+    explore_harm: int = 2
     #: the global step's box: the testbed's pool box widened this many times (see isps_ros.surrogate.search_box)
     box_scale: float = 2.0
     #: initial side of the global step's own trust region (TuRBO): a box around the incumbent, as a fraction of the box
@@ -99,8 +122,20 @@ class ISPSConfig(SearchConfig):
     #: largest side of that region (fraction of the box)
     gp_region_max: float = 1.0
 
+    #: step direction in the trust region: "natural" (F^-1 g, F the trajectory Fisher information at the
+    #: ascent's start; first trial step on the KL boundary) or "gradient" (steepest ascent in parameter units)
+    tr_metric: str = "natural"
+    #: stop an ascent once an accepted step reaches this fraction of the radius (one trust-region step per batch)
+    tr_boundary: float = 0.25
+
     def __post_init__(self):
         super().__post_init__()
+        if self.explore_gate not in ("improved", "always"):
+            raise ValueError(f"explore_gate must be 'improved' or 'always', got {self.explore_gate!r}")
+        if self.tr_metric not in ("natural", "gradient"):
+            raise ValueError(f"tr_metric must be 'natural' or 'gradient', got {self.tr_metric!r}")
+        if not self.tr_boundary > 0:
+            raise ValueError(f"tr_boundary must be > 0 (above 1: never stop at the boundary), got {self.tr_boundary!r}")
         if self.ess_threshold_mode != "absolute":
             raise ValueError("isps uses an absolute ESS threshold (ess_threshold_mode 'absolute')")
         if not self.lcb_lambda >= 0:
@@ -109,6 +144,8 @@ class ISPSConfig(SearchConfig):
             raise ValueError("need 0 < tr_min_radius <= tr_radius <= tr_max_radius")
         if not self.tr_factor > 1:
             raise ValueError(f"tr_factor must be > 1, got {self.tr_factor!r}")
+        if int(self.explore_harm) != self.explore_harm or self.explore_harm < 0:
+            raise ValueError(f"explore_harm must be an integer >= 0, got {self.explore_harm!r}")
         if not self.tr_z > 0:
             raise ValueError(f"tr_z must be > 0, got {self.tr_z!r}")
 
@@ -131,6 +168,8 @@ class PessimisticSearch(ESSSearch):
         #: the trust-region radius in nats (set by the learner before each search)
         self.radius = float(config.tr_radius)
         self._centre: tuple[np.ndarray, np.ndarray] | None = None  # (trial rows, their log w at the start)
+        self._fisher = None  # g -> F^-1 g at the current ascent's start
+        self._last_divergence = 0.0
 
     def objective(self, e: Estimate) -> np.ndarray:
         with np.errstate(divide="ignore"):
@@ -145,9 +184,40 @@ class PessimisticSearch(ESSSearch):
     def admissible(self, est, theta, thr) -> bool:
         est.ess_checks += 1
         d, log_w = self.divergence(est, theta)
+        self._last_divergence = d
         return d <= self.radius and float(np.exp(log_ess(log_w))) >= thr
 
-    def _ascend(self, est, theta, u, ess, thr, evals0):
+    def stop_after_step(self) -> bool:
+        """Stop the ascent when its accepted step reached ``tr_boundary`` of the radius."""
+        return self._last_divergence >= self.config.tr_boundary * self.radius
+
+    def fisher(self, est, theta: np.ndarray, rows: np.ndarray) -> np.ndarray:
+        """Trajectory Fisher information at ``theta`` from trials ``rows``, shape (n, n).
+
+        F = mean over the trials of sum_t g_t g_t^T, g_t = grad log pi_theta(u_t | s_t):
+        D(theta + delta) ~= delta^T F delta / 2 (the KL's quadratic form; the cross-step
+        terms vanish in expectation).  A ridge of 1e-6 of its mean eigenvalue keeps it
+        invertible.
+        """
+        g = self.policy.grad_log_prob(theta, est._states_tm[:, rows], est._actions_tm[:, rows])  # (T, r, n)
+        if est._any_pad:
+            g[est._pad_tm[:, rows]] = 0.0
+        g = g.reshape(-1, g.shape[-1])
+        F = g.T @ g / rows.size
+        return F + 1e-6 * max(float(np.trace(F)) / F.shape[0], 1e-300) * np.eye(F.shape[0])
+
+    def precondition(self, g: np.ndarray) -> np.ndarray:
+        if self.config.tr_metric != "natural" or self._fisher is None:
+            return g
+        return self._fisher(g)
+
+    def first_step(self, g: np.ndarray, d: np.ndarray, slope: float) -> float:
+        if d is g:
+            return super().first_step(g, d, slope)
+        return float(np.sqrt(2.0 * self.radius / slope))  # d^T F d = g^T F^-1 g = slope: on the KL boundary
+
+    def centre_at(self, est, theta: np.ndarray) -> None:
+        """Centre the trust region on ``theta``: its trials, their log weights and (natural metric) F^-1."""
         theta = np.asarray(theta, dtype=float)
         memory = est.memory
         j = np.flatnonzero(np.all(memory.policy_thetas == theta, axis=1))
@@ -155,6 +225,16 @@ class PessimisticSearch(ESSSearch):
         if rows.size == 0:  # not a past policy: its neighbourhood is measured on every trial
             rows = np.arange(memory.n_trials)
         self._centre = (rows, est.log_weights(theta)[rows])
+        self._fisher = None
+        if self.config.tr_metric == "natural":
+            try:
+                c = linalg.cho_factor(self.fisher(est, theta, rows))
+            except (linalg.LinAlgError, ValueError):  # singular or not finite: steepest ascent
+                return
+            self._fisher = lambda g: linalg.cho_solve(c, g)
+
+    def _ascend(self, est, theta, u, ess, thr, evals0):
+        self.centre_at(est, theta)
         return super()._ascend(est, theta, u, ess, thr, evals0)
 
 
@@ -181,6 +261,8 @@ class TrustRegionISPSLearner(Learner):
         self.region = float(config.gp_region)
         self._failures = 0
         self._last_global: tuple[np.ndarray, float] | None = None
+        #: global steps whose realised mean was significantly below the first policy's
+        self.harm = 0
         #: the trust region's current radius (nats of trajectory KL)
         self.radius = float(config.tr_radius)
         #: the last local proposal: theta, the U_hat predicted for it, its KL from the ascent's start
@@ -208,7 +290,7 @@ class TrustRegionISPSLearner(Learner):
         self.last_calibration = (realised, float(z))
         if z < -cfg.tr_z:  # significantly worse than predicted: the model was trusted too far
             self.radius = max(self.radius / cfg.tr_factor, cfg.tr_min_radius)
-        elif z > -1.0 and divergence >= 0.5 * self.radius:  # as good as predicted, at the boundary
+        elif z > -1.0 and divergence >= cfg.tr_boundary * self.radius:  # as good as predicted, at the boundary
             self.radius = min(self.radius * cfg.tr_factor, cfg.tr_max_radius)
 
     def restore(self, values: dict) -> None:
@@ -220,6 +302,9 @@ class TrustRegionISPSLearner(Learner):
         if isinstance(g, (int, float)) and np.isfinite(g) and g > 0:
             self.region = float(g)
             self._failures = int(values.get("gp_failures", 0) or 0)
+        h = values.get("gp_harm")
+        if isinstance(h, (int, float)) and np.isfinite(h) and h >= 0:
+            self.harm = int(h)
         if values.get("global_step") == 1.0:
             try:
                 theta = np.array([float(values[f"theta_{n}"]) for n in self.policy.param_names])
@@ -244,17 +329,20 @@ class TrustRegionISPSLearner(Learner):
         self.search.radius = self.radius
         result = self.last_result = self.search.search(memory)
         est = self.search._estimator
-        se0 = float(est.evaluate(result.path[0]).se[0])
+        se0 = float(est.evaluate(result.path[0], baseline=False).se[0])  # se needs no baseline
         gain = float(result.objective - result.start_u_hat)
         d = result.diagnostics()
         d.update({"lcb": float(result.objective), "lcb_gain": gain, "start_se": se0, "tr_radius": self.radius,
-                  "gp_region": self.region, "gp_failures": float(self._failures)})
+                  "gp_region": self.region, "gp_failures": float(self._failures), "gp_harm": float(self.harm)})
         if self.last_calibration is not None:
             d["realised_last"], d["tr_z"] = self.last_calibration
-        if not gain >= self.config.explore_below * se0 and memory.n_trials >= 2:
-            theta, predicted, ei = self._global_step(memory)
-            d.update({"gp_predicted": predicted, "gp_ei": ei})
-            if ei >= self.config.explore_ei * se0:
+        harm_stop = 0 < self.config.explore_harm <= self.harm
+        if not gain >= self.config.explore_below * se0 and memory.n_trials >= 2 and not harm_stop:
+            theta, predicted, ei, spread = self._global_step(memory)
+            improved = self.improved(memory)
+            d.update({"gp_predicted": predicted, "gp_ei": ei, "gp_spread": spread, "improved": float(improved)})
+            gated = self.config.explore_gate == "always" or improved
+            if not gated or ei >= self.config.explore_ei * se0:
                 best = float(np.max(self.policy_means(memory)[1]))
                 self._last, self._last_global = None, (np.array(theta), best)
                 e = est.evaluate(theta)
@@ -275,6 +363,12 @@ class TrustRegionISPSLearner(Learner):
                   "predicted": float(result.u_hat)})
         return Proposal(result.theta, self.config.trials_per_iteration, d)
 
+    def improved(self, memory: TrialMemory) -> bool:
+        """Is the best past policy's mean return above the first policy's by more than ``tr_z`` standard errors?"""
+        _, means, sems = self.policy_means(memory)
+        b = int(np.argmax(means))
+        return bool(means[b] - means[0] > self.config.tr_z * np.hypot(sems[b], sems[0]))
+
     def policy_means(self, memory: TrialMemory) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Every past policy's theta (J, n), mean return (J,) and its standard error (J,)."""
         R = memory.returns(self.config.gamma)
@@ -293,12 +387,14 @@ class TrustRegionISPSLearner(Learner):
         if self._last_global is None:
             return
         theta, best_before = self._last_global
-        thetas, means, _ = self.policy_means(memory)
+        thetas, means, sems = self.policy_means(memory)
         hit = np.flatnonzero(np.all(thetas == theta, axis=1))
         if hit.size == 0:
             return
         self._last_global = None
         cfg = self.config
+        if means[hit[0]] < means[0] - cfg.tr_z * np.hypot(sems[hit[0]], sems[0]):
+            self.harm += 1
         if means[hit[0]] > best_before:
             self.region, self._failures = min(2 * self.region, cfg.gp_region_max), 0
         else:
@@ -306,11 +402,12 @@ class TrustRegionISPSLearner(Learner):
             if self._failures >= 2:
                 self.region, self._failures = max(self.region / 2, cfg.gp_region_min), 0
 
-    def _global_step(self, memory: TrialMemory) -> tuple[np.ndarray, float, float]:
+    def _global_step(self, memory: TrialMemory) -> tuple[np.ndarray, float, float, float]:
         """Largest expected improvement under a GP over the policies' mean returns, near the incumbent.
 
-        Returns the theta, the GP's predicted mean return there and its expected
-        improvement over the best mean so far (return units).
+        Returns the theta, the GP's predicted mean return there, its expected
+        improvement over the best mean so far (return units) and the spread (standard
+        deviation) of the past policies' mean returns, the GP's unit (return units).
         """
         cfg = self.config
         thetas, means, sems = self.policy_means(memory)
@@ -321,7 +418,8 @@ class TrustRegionISPSLearner(Learner):
         incumbent = thetas[int(np.argmax(gp.predict(thetas)[0]))]
         half = 0.5 * self.region * (high - low)
         theta = gp.maximise_ei(rng, box=(np.maximum(low, incumbent - half), np.minimum(high, incumbent + half)))
-        return theta, float(gp.predict(theta)[0][0]), float(gp.sd * gp.expected_improvement(theta[None])[0])
+        return (theta, float(gp.predict(theta)[0][0]), float(gp.sd * gp.expected_improvement(theta[None])[0]),
+                float(gp.sd))
 
 
 __all__ = ["ISPSConfig", "TrustRegionISPSLearner", "PessimisticSearch"]
