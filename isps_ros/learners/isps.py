@@ -37,7 +37,8 @@ and changes three things:
    the realised mean return R_bar of the trials just run is compared with the U_hat that
    chose them, in standard errors of R_bar: z = (R_bar - U_hat) / se(R_bar).
    z < -``tr_z`` (the model was trusted too far): the radius shrinks by ``tr_factor``;
-   z > -1 with the proposal on the region's boundary (the prediction held): it grows.
+   z > -1 with the proposal on the region's boundary (its KL at least ``tr_boundary`` of
+   the radius; the prediction held): it grows.
    This is the ratio test of classic trust-region methods (Nocedal and Wright, Alg. 4.1)
    made noise-aware: with 10 trials per batch the plain ratio of actual to predicted
    improvement is mostly noise.
@@ -57,7 +58,9 @@ and changes three things:
    failing" (cartpole's failing pool policies: every trial fails alike, the GP is flat,
    and only exploring finds the good region) from "flat and good" (near LQR's optimum
    the GP's expected improvement is 1e-20..1e-70 return units, and a GP step there only
-   spends a batch on a worse policy).
+   spends a batch on a worse policy).  And once ``explore_harm`` global steps have
+   realised a mean below the first policy's by more than ``tr_z`` standard errors, no
+   more are taken: exploration must not make the robot worse than where it started.
 
 The final policy (:meth:`recommend`, what the run hands over) is never a global step: it
 is the local search's best lower bound.  The trust region's state is in every proposal's
