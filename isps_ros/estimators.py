@@ -335,6 +335,22 @@ class ReturnEstimator:
             g[self._pad_tm] = 0.0
         return g
 
+    def fisher_information(self, theta: np.ndarray, rows: np.ndarray) -> np.ndarray:
+        """Trajectory Fisher information at ``theta`` from the trials ``rows`` (index array), shape (n, n).
+
+        ``F = mean_i sum_t g_it g_it^T`` with ``g_it = grad log pi_theta(u_it | s_it)``: for
+        trials drawn from pi_theta, ``KL(P_theta || P_theta+delta) ~= delta^T F delta / 2``
+        (the dynamics cancel; the cross-step terms vanish in expectation).  A ridge of 1e-6
+        of its mean eigenvalue keeps it invertible.
+        """
+        g = self.policy.grad_log_prob(np.asarray(theta, dtype=float), self._states_tm[:, rows],
+                                      self._actions_tm[:, rows])  # (T, r, n)
+        if self._any_pad:
+            g[self._pad_tm[:, rows]] = 0.0
+        g = g.reshape(-1, g.shape[-1])
+        F = g.T @ g / len(rows)
+        return F + 1e-6 * max(float(np.trace(F)) / F.shape[0], 1e-300) * np.eye(F.shape[0])
+
     def _scores(self, theta: np.ndarray, out: np.ndarray | None = None) -> np.ndarray:
         """Prefix scores grad log P(tau_{i,1:t}; theta), time-major, shape (T, N, n).
 

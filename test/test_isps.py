@@ -116,7 +116,7 @@ def test_fisher_is_the_gaussian_policy_fisher_times_the_horizon():
     # (Monte-Carlo s.d. with 20,000 trials: 1.5% on the diagonal, 0.08 off it)
     T, n = 3, 20000
     search, est = _bandit_search(n, 0, T)
-    F = search.fisher(est, START, np.arange(n))
+    F = est.fisher_information(START, np.arange(n))
     np.testing.assert_allclose(np.diag(F), T * np.array([1 / 0.5**2, 2.0]), rtol=0.05)
     assert abs(F[0, 1]) < 0.3
 

@@ -194,25 +194,9 @@ class PessimisticSearch(ESSSearch):
         """Stop the ascent when its accepted step reached ``tr_boundary`` of the radius."""
         return self._last_divergence >= self.config.tr_boundary * self.radius
 
-    def fisher(self, est, theta: np.ndarray, rows: np.ndarray) -> np.ndarray:
-        """Trajectory Fisher information at ``theta`` from trials ``rows``, shape (n, n).
-
-        F = mean over the trials of sum_t g_t g_t^T, g_t = grad log pi_theta(u_t | s_t):
-        D(theta + delta) ~= delta^T F delta / 2 (the KL's quadratic form; the cross-step
-        terms vanish in expectation).  A ridge of 1e-6 of its mean eigenvalue keeps it
-        invertible.
-        """
-        g = self.policy.grad_log_prob(theta, est._states_tm[:, rows], est._actions_tm[:, rows])  # (T, r, n)
-        if est._any_pad:
-            g[est._pad_tm[:, rows]] = 0.0
-        g = g.reshape(-1, g.shape[-1])
-        F = g.T @ g / rows.size
-        return F + 1e-6 * max(float(np.trace(F)) / F.shape[0], 1e-300) * np.eye(F.shape[0])
-
     def precondition(self, g: np.ndarray) -> np.ndarray:
-        if self.config.tr_metric != "natural" or self._fisher is None:
-            return g
-        return self._fisher(g)
+        """The natural direction F^-1 g (F at the ascent's start), or g with ``tr_metric`` "gradient"."""
+        return g if self._fisher is None else self._fisher(g)
 
     def first_step(self, g: np.ndarray, d: np.ndarray, slope: float) -> float:
         if d is g:
@@ -231,7 +215,7 @@ class PessimisticSearch(ESSSearch):
         self._fisher = None
         if self.config.tr_metric == "natural":
             try:
-                c = linalg.cho_factor(self.fisher(est, theta, rows))
+                c = linalg.cho_factor(est.fisher_information(theta, rows))
             except (linalg.LinAlgError, ValueError):  # singular or not finite: steepest ascent
                 return
             self._fisher = lambda g: linalg.cho_solve(c, g)
