@@ -156,7 +156,7 @@ def test_global_step_gate(monkeypatch, gate, improved, ei, global_step):
     mem = _lqr_memory([THETA0])
     cfg = make_config("isps", explore_ei=0.01, explore_gate=gate, explore_below=1e9)  # the local step always stalls
     learner = TrustRegionISPSLearner(TB.policy, cfg, np.random.default_rng(0))
-    monkeypatch.setattr(learner, "_global_step", lambda m: (np.array(THETA0, float) + 0.1, -1.0, ei, 1.0))
+    monkeypatch.setattr(learner, "_global_step", lambda m: (np.array(THETA0, float) + 0.1, -1.0, ei))
     monkeypatch.setattr(learner, "improved", lambda m: improved)
     p = learner.propose(mem)
     assert p.diagnostics["global_step"] == global_step

@@ -57,7 +57,7 @@ and changes three things:
    errors of U_hat; before that it needs none.  This is how the learner tells "flat and
    failing" (cartpole's failing pool policies: every trial fails alike, the GP is flat,
    and only exploring finds the good region) from "flat and good" (near LQR's optimum
-   the GP's expected improvement is 1e-20..1e-70 return units, and a GP step there only
+   the GP's expected improvement is 1e-11..1e-54 return units, and a GP step there only
    spends a batch on a worse policy).  And once ``explore_harm`` global steps have
    realised a mean below the first policy's by more than ``tr_z`` standard errors, no
    more are taken: exploration must not make the robot worse than where it started.
@@ -325,9 +325,9 @@ class TrustRegionISPSLearner(Learner):
             d["realised_last"], d["tr_z"] = self.last_calibration
         harm_stop = 0 < self.config.explore_harm <= self.harm
         if not gain >= self.config.explore_below * se0 and memory.n_trials >= 2 and not harm_stop:
-            theta, predicted, ei, spread = self._global_step(memory)
+            theta, predicted, ei = self._global_step(memory)
             improved = self.improved(memory)
-            d.update({"gp_predicted": predicted, "gp_ei": ei, "gp_spread": spread, "improved": float(improved)})
+            d.update({"gp_predicted": predicted, "gp_ei": ei, "improved": float(improved)})
             gated = self.config.explore_gate == "always" or improved
             if not gated or ei >= self.config.explore_ei * se0:
                 best = float(np.max(self.policy_means(memory)[1]))
@@ -389,12 +389,11 @@ class TrustRegionISPSLearner(Learner):
             if self._failures >= 2:
                 self.region, self._failures = max(self.region / 2, cfg.gp_region_min), 0
 
-    def _global_step(self, memory: TrialMemory) -> tuple[np.ndarray, float, float, float]:
+    def _global_step(self, memory: TrialMemory) -> tuple[np.ndarray, float, float]:
         """Largest expected improvement under a GP over the policies' mean returns, near the incumbent.
 
-        Returns the theta, the GP's predicted mean return there, its expected
-        improvement over the best mean so far (return units) and the spread (standard
-        deviation) of the past policies' mean returns, the GP's unit (return units).
+        Returns the theta, the GP's predicted mean return there and its expected
+        improvement over the best mean so far (return units).
         """
         cfg = self.config
         thetas, means, sems = self.policy_means(memory)
@@ -405,8 +404,7 @@ class TrustRegionISPSLearner(Learner):
         incumbent = thetas[int(np.argmax(gp.predict(thetas)[0]))]
         half = 0.5 * self.region * (high - low)
         theta = gp.maximise_ei(rng, box=(np.maximum(low, incumbent - half), np.minimum(high, incumbent + half)))
-        return (theta, float(gp.predict(theta)[0][0]), float(gp.sd * gp.expected_improvement(theta[None])[0]),
-                float(gp.sd))
+        return theta, float(gp.predict(theta)[0][0]), float(gp.sd * gp.expected_improvement(theta[None])[0])
 
 
 __all__ = ["ISPSConfig", "TrustRegionISPSLearner", "PessimisticSearch"]

@@ -1,0 +1,65 @@
+"""Per-iteration trace of one ``isps`` run: what each proposal decided and why (docs/results.md).
+
+Runs the Section-7 protocol in process (M = 10; simulator seed
+:func:`isps_ros.experiment.sim_seed_of`, as in the grid, so a traced run is the grid's run)
+and prints one line per iteration: the return of the policy run (LQR: closed form), its
+batch's standard error, and the diagnostics of the proposal that chose it -- whether it
+was a GP step, the GP's expected improvement (return units), the start's standard error
+of U_hat, the local lower bound's gain, whether the run had improved on its first
+policy, the count of harmful GP steps and the trust region's radius.
+
+    python bench/isps_trace.py --testbed lqr --policy 9 --seed 0
+    python bench/isps_trace.py --testbed lqr --policy 0 --overrides '{"explore_ei": 0}'
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import math
+
+import numpy as np
+
+from isps_ros.experiment import run_metadata
+from isps_ros.learners import make_config
+from isps_ros.runner import run_in_process
+
+COLUMNS = ("global_step", "gp_ei", "start_se", "lcb_gain", "improved", "gp_harm", "tr_radius")
+
+
+def trace(testbed: str, policy: int, seed: int, iterations: int, overrides: dict) -> list[tuple]:
+    """(iteration, return, return s.e., diagnostics of the proposal that chose it...) per iteration."""
+    meta = run_metadata(testbed, "isps", policy, seed, iterations, 10, overrides, None, None)
+    config = make_config("isps", trials_per_iteration=10, **overrides)
+    reports = run_in_process(testbed, "isps", iterations=iterations, trials_per_iteration=10, seed=seed,
+                             sim_seed=meta["sim_seed"], config=config, per_trial=False, initial_policy=policy,
+                             theta0=meta["theta0"])
+    rows, chose = [], {}
+    for rep in reports:
+        if testbed == "lqr":
+            from isps_ros.testbeds.lqr import lqr_expected_return
+
+            value = float(np.mean([lqr_expected_return(np.asarray(t)) for t in rep.thetas]))
+        else:
+            value = float(rep.mean_return)
+        R = np.array([t.discounted_return() for t in rep.trials])
+        se = float(np.std(R, ddof=1) / math.sqrt(R.size)) if R.size > 1 else math.nan
+        rows.append((rep.iteration, value, se) + tuple(float(chose.get(c, math.nan)) for c in COLUMNS))
+        chose = rep.next_diagnostics
+    return rows
+
+
+def main(argv=None) -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--testbed", default="lqr")
+    ap.add_argument("--policy", type=int, default=0, help="pool index of the initial policy")
+    ap.add_argument("--seed", type=int, default=0, help="learner seed")
+    ap.add_argument("--iterations", type=int, default=50)
+    ap.add_argument("--overrides", default="{}", help="JSON object of isps config overrides")
+    a = ap.parse_args(argv)
+    print("iteration return return_se " + " ".join(COLUMNS))
+    for row in trace(a.testbed, a.policy, a.seed, a.iterations, json.loads(a.overrides)):
+        print(" ".join(f"{v:.4g}" if isinstance(v, float) else str(v) for v in row))
+
+
+if __name__ == "__main__":
+    main()
