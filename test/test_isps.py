@@ -171,7 +171,7 @@ def test_global_steps_stop_after_two_that_made_the_policy_worse_than_its_start(m
     monkeypatch.setattr(learner, "improved", lambda m: False)
     mem = _lqr_memory([start])
     for k in range(2):
-        learner._last_global = (np.array(unstable, float), float(np.mean(mem.returns())))
+        learner._last_global = (np.array(unstable, float), float(np.mean(mem.returns())), 0.0)
         mem = _lqr_memory([start] + [unstable] * (k + 1))
         p = learner.propose(mem)
         assert learner.harm == k + 1
@@ -180,6 +180,28 @@ def test_global_steps_stop_after_two_that_made_the_policy_worse_than_its_start(m
     fresh = make_learner("isps", TB.policy, np.random.default_rng(0))
     fresh.restore({"gp_harm": 2.0, "gp_region": 0.1})
     assert fresh.harm == 2
+
+
+@pytest.mark.parametrize("improved, beat_by_se, region", [
+    (True, 3.0, 0.2),    # improved, beat the best by 3 s.e.: a success, the region doubles
+    (True, 1.0, 0.1),    # improved, beat it within the noise: neither success nor failure
+    (False, 1.0, 0.2),   # not yet improved: any beat is a success (exploration stays broad)
+    (True, -1.0, 0.1),   # did not beat it: a first failure (two halve the region)
+])
+def test_global_region_grows_only_after_a_significant_beat_once_improved(monkeypatch, improved, beat_by_se, region):
+    theta = lqr_theta(-0.5, 0.3)
+    mem = _lqr_memory([THETA0, theta])
+    learner = TrustRegionISPSLearner(TB.policy, make_config("isps", gp_region=0.1, gp_grow_z=2.0),
+                                     np.random.default_rng(0))
+    monkeypatch.setattr(learner, "improved", lambda m: improved)
+    _, means, sems = learner.policy_means(mem)
+    best_se = 0.01
+    best = float(means[1] - beat_by_se * np.hypot(sems[1], best_se))
+    learner._last_global = (np.array(theta, float), best, best_se)
+    learner._calibrate_region(mem)
+    assert learner.region == pytest.approx(region)
+    assert learner._failures == (1 if beat_by_se < 0 else 0)
+    assert learner._last_global is None
 
 
 def _learner_with_prediction(predicted, divergence):

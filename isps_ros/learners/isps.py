@@ -113,11 +113,19 @@ class ISPSConfig(SearchConfig):
     #: when the explore_ei gate applies: "improved" (once the best policy's mean beats the first policy's by
     #: tr_z standard errors; before that, every stalled local step is replaced by a GP step) or "always"
     explore_gate: str = "improved"
+    #: before that (explore_gate "improved"), a global step still needs this many standard errors of expected
+    #: improvement: a GP that expects nothing anywhere (EI 0 to machine precision) has nothing to explore
+    explore_ei_initial: float = 0.0
     #: stop taking global steps once this many of them realised a mean significantly (tr_z standard
     #: errors) below the first policy's (0: never stop): exploration must not make the robot worse than its start
     explore_harm: int = 2
     #: the global step's box: the testbed's pool box widened this many times (see isps_ros.surrogate.search_box)
     box_scale: float = 2.0
+    #: the GP's output warp: "none" (standardised mean returns) or "copula" (their normal scores; isps_ros.surrogate)
+    gp_warp: str = "none"
+    #: the global step's region grows after a step whose mean beat the best mean before it by this many standard
+    #: errors (0: any beat, as in TuRBO's noise-free rule)
+    gp_grow_z: float = 0.0
     #: initial side of the global step's own trust region (TuRBO): a box around the incumbent, as a fraction of the box
     gp_region: float = 0.1
     #: smallest side of that region (fraction of the box)
@@ -135,6 +143,8 @@ class ISPSConfig(SearchConfig):
         super().__post_init__()
         if self.explore_gate not in ("improved", "always"):
             raise ValueError(f"explore_gate must be 'improved' or 'always', got {self.explore_gate!r}")
+        if self.gp_warp not in ("none", "copula"):
+            raise ValueError(f"gp_warp must be 'none' or 'copula', got {self.gp_warp!r}")
         if self.tr_metric not in ("natural", "gradient"):
             raise ValueError(f"tr_metric must be 'natural' or 'gradient', got {self.tr_metric!r}")
         if not self.tr_boundary > 0:
@@ -149,6 +159,8 @@ class ISPSConfig(SearchConfig):
             raise ValueError(f"tr_factor must be > 1, got {self.tr_factor!r}")
         if int(self.explore_harm) != self.explore_harm or self.explore_harm < 0:
             raise ValueError(f"explore_harm must be an integer >= 0, got {self.explore_harm!r}")
+        if not self.gp_grow_z >= 0:
+            raise ValueError(f"gp_grow_z must be >= 0, got {self.gp_grow_z!r}")
         if not self.tr_z > 0:
             raise ValueError(f"tr_z must be > 0, got {self.tr_z!r}")
 
@@ -295,7 +307,7 @@ class TrustRegionISPSLearner(Learner):
         if values.get("global_step") == 1.0:
             try:
                 theta = np.array([float(values[f"theta_{n}"]) for n in self.policy.param_names])
-                self._last_global = (theta, float(values["gp_best_before"]))
+                self._last_global = (theta, float(values["gp_best_before"]), float(values.get("gp_best_before_se", 0.0)))
             except (KeyError, TypeError, ValueError):
                 pass
             return
@@ -329,11 +341,14 @@ class TrustRegionISPSLearner(Learner):
             improved = self.improved(memory)
             d.update({"gp_predicted": predicted, "gp_ei": ei, "improved": float(improved)})
             gated = self.config.explore_gate == "always" or improved
-            if not gated or ei >= self.config.explore_ei * se0:
-                best = float(np.max(self.policy_means(memory)[1]))
-                self._last, self._last_global = None, (np.array(theta), best)
+            need = self.config.explore_ei if gated else self.config.explore_ei_initial
+            if (not gated and need == 0) or ei >= need * se0:
+                _, means, sems = self.policy_means(memory)
+                b = int(np.argmax(means))
+                best, best_se = float(means[b]), float(sems[b])
+                self._last, self._last_global = None, (np.array(theta), best, best_se)
                 e = est.evaluate(theta)
-                d.update({"global_step": 1.0, "predicted": predicted, "gp_best_before": best,
+                d.update({"global_step": 1.0, "predicted": predicted, "gp_best_before": best, "gp_best_before_se": best_se,
                           "u_hat": float(e.u_hat[0]), "ess": float(e.ess[0]), "tr_divergence": float("nan")})
                 return Proposal(theta, self.config.trials_per_iteration, d)
         div = float(self.search.divergence(est, result.theta)[0]) if result.inner_iterations else 0.0
@@ -373,7 +388,7 @@ class TrustRegionISPSLearner(Learner):
         """Resize the global step's region: grow after a step that beat the best mean, shrink after two that did not."""
         if self._last_global is None:
             return
-        theta, best_before = self._last_global
+        theta, best_before, best_se = self._last_global
         thetas, means, sems = self.policy_means(memory)
         hit = np.flatnonzero(np.all(thetas == theta, axis=1))
         if hit.size == 0:
@@ -382,8 +397,11 @@ class TrustRegionISPSLearner(Learner):
         cfg = self.config
         if means[hit[0]] < means[0] - cfg.tr_z * np.hypot(sems[hit[0]], sems[0]):
             self.harm += 1
-        if means[hit[0]] > best_before:
+        grow_z = cfg.gp_grow_z if cfg.explore_gate == "always" or self.improved(memory) else 0.0
+        if means[hit[0]] > best_before + grow_z * np.hypot(sems[hit[0]], best_se):
             self.region, self._failures = min(2 * self.region, cfg.gp_region_max), 0
+        elif means[hit[0]] > best_before:  # above the best, within the noise: neither a success nor a failure
+            pass
         else:
             self._failures += 1
             if self._failures >= 2:
@@ -400,11 +418,11 @@ class TrustRegionISPSLearner(Learner):
         low, high = search_box(cfg.box_scale, memory.testbed, thetas[0])
         low, high = np.minimum(low, thetas.min(axis=0)), np.maximum(high, thetas.max(axis=0))
         rng = np.random.default_rng([self.seed, len(thetas)])
-        gp = PolicyGP(low, high).fit(thetas, means, sems, rng)
+        gp = PolicyGP(low, high, cfg.gp_warp).fit(thetas, means, sems, rng)
         incumbent = thetas[int(np.argmax(gp.predict(thetas)[0]))]
         half = 0.5 * self.region * (high - low)
         theta = gp.maximise_ei(rng, box=(np.maximum(low, incumbent - half), np.minimum(high, incumbent + half)))
-        return theta, float(gp.predict(theta)[0][0]), float(gp.sd * gp.expected_improvement(theta[None])[0])
+        return theta, float(gp.predict(theta)[0][0]), float(gp.expected_improvement_return(theta[None])[0])
 
 
 __all__ = ["ISPSConfig", "TrustRegionISPSLearner", "PessimisticSearch"]
