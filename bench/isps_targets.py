@@ -10,7 +10,9 @@ Reads every run CSV in ``--out`` (``isps reproduce --algorithm isps ours bo ps+m
 * paired differences isps - X at 500 trials over the same (initial policy, seed) runs:
   mean ± paired s.e., and how many runs isps wins;
 * the runs in which isps ended below its initial policy: the last 5 iterations' mean
-  against the first iteration's, beyond 2 standard errors of that difference;
+  against the first iteration's, beyond 2 standard errors of that difference; and the
+  same comparison on fresh trials of the same policies (``--fresh``; not LQR, whose
+  closed form is exact);
 * calibration: the mean of predicted - realised per run, against the standard error of
   one iteration's realised mean.
 
@@ -81,12 +83,36 @@ def mean_se(v) -> tuple[float, float]:
     return float(v.mean()), float(v.std(ddof=1) / math.sqrt(v.size)) if v.size > 1 else math.nan
 
 
+def fresh_check(testbed: str, rows: list[dict], n: int, run: tuple[int, int]) -> tuple[float, float, float, float]:
+    """The same comparison on fresh trials: the initial policy and each of the last WINDOW policies run again.
+
+    Returns the fresh means of the initial and the last policies, their difference and its s.e.
+
+    A 10-trial first batch can be lucky (acrobot's returns are bimodal: balance, about 0, or
+    fall, -400 to -800), so the run's own first batch is a noisy reference.  Here the initial
+    policy gets ``n`` fresh trials and each of the last WINDOW policies ``n // WINDOW``;
+    generator ``np.random.default_rng([20261215, policy, seed])``.
+    """
+    from isps_ros import testbeds
+
+    tb = testbeds.make(testbed)
+    rng = np.random.default_rng([20261215, *run])
+    names = sorted((c for c in rows[0] if c.startswith("theta_")), key=lambda c: int(c.split("_")[1]))
+    theta = lambda r: np.array([r[c] for c in names])  # noqa: E731
+    start = tb.rollout(theta(rows[0]), n, rng).returns
+    end = np.concatenate([tb.rollout(theta(r), n // WINDOW, rng).returns for r in rows[-WINDOW:]])
+    se = math.sqrt(start.var(ddof=1) / start.size + end.var(ddof=1) / end.size)
+    return float(start.mean()), float(end.mean()), float(end.mean() - start.mean()), se
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--out", default="runs/reproduce")
     ap.add_argument("--seed", type=int, nargs="+", help="only the runs of these learner seeds (default all)")
     ap.add_argument("--window", type=int, default=WINDOW,
                     help="iterations averaged for the value at a trial count (default 5; 1: that iteration alone)")
+    ap.add_argument("--fresh", type=int, default=500,
+                    help="a run that ended below its first batch is checked on this many fresh trials (0: no check)")
     a = ap.parse_args(argv)
     runs = load(a.out, a.seed)
     print(wall_times(a.out))
@@ -131,6 +157,14 @@ def main(argv=None) -> int:
                 worse.append(f"p{k} s{s}: {first['mean_return']:.4g} -> {np.mean([r['mean_return'] for r in last]):.4g}")
         print(f"\nisps ended below its initial policy (last {WINDOW} iterations vs the first, beyond 2 s.e.) in "
               f"{len(worse)}/{n} runs" + (": " + "; ".join(worse) if worse else ""))
+        if a.fresh and tb != "lqr":
+            checks = {run: fresh_check(tb, rows, a.fresh, run) for run, rows in sorted(runs[(tb, "isps")].items())}
+            below = [f"p{k} s{s}: {c[0]:.4g} -> {c[1]:.4g} ({c[2]:+.3g} ± {c[3]:.2g})"
+                     for (k, s), c in checks.items() if c[2] < -2 * c[3]]
+            d = np.array([c[2] for c in checks.values()])
+            print(f"\non fresh trials ({a.fresh} of the initial policy, {a.fresh // WINDOW} of each of the last {WINDOW} "
+                  f"policies; generator [20261215, policy, seed]): last {WINDOW} - initial {fmt(*mean_se(d))}; below "
+                  f"beyond 2 s.e. in {len(below)}/{n} runs" + (": " + "; ".join(below) if below else ""))
         print(f"\ncalibration (mean over iterations 2-50 of predicted - realised, per run; mean ± s.e. over runs):\n")
         print("| algorithm | optimism | s.e. of one iteration's realised mean | within 1 s.e. |")
         print("|---|---|---|---|")
