@@ -5,27 +5,13 @@ are its inputs and their mean returns its targets, so it sees further than the
 likelihood ratios, which vanish away from the data (Wilson, Fern and Tadepalli, JMLR
 2014, use a kernel over policies in the same role).
 
-Model: inputs scaled to the unit box, targets standardised (or, with ``warp="copula"``,
-replaced by their normal scores, below); a Matern-5/2 kernel with one
+Model: inputs scaled to the unit box, targets standardised; a Matern-5/2 kernel with one
 length scale per parameter (ARD), a signal variance and a noise variance that is
 floored at each policy's own standard error of the mean (heteroscedastic: a policy
 with more trials is trusted more).  Hyperparameters maximise the log marginal
 likelihood (L-BFGS-B from the default and from random starts).  Expected improvement
 (Jones et al. 1998) is maximised over random points of the box, the best polished by
 L-BFGS-B.
-
-**Output warping** (``warp="copula"``).  Mean returns span orders of magnitude over a run
-(LQR: -70 at the start, -0.14 near the optimum, -9,400 at an unstable gain), and a GP on
-standardised returns takes its signal scale from the worst policies: near the optimum it
-then believes that anything unexplored may be far better.  The copula warp (Gaussian
-copula of Salinas, Shen and Perrone, ICML 2020; HEBO's output transforms serve the same
-end) fits the GP to the normal scores z_i = Phi^-1((rank_i - 1/2) / J) of the J means
-instead, so the model is invariant to any increasing transform of the returns, shift and
-scale included.  The warp y -> z is the piecewise-linear interpolant through the sorted
-(mean, score) pairs, extended linearly beyond the ends with the slope of the outer
-tenth of the points; a policy's standard error maps to half the width of the image of
-its +-1 s.e. interval.  Predictions and expected improvement in return units integrate
-the latent Gaussian through the inverse warp (Gauss-Hermite, 40 nodes).
 
 This module never imports rclpy.
 """
@@ -62,49 +48,6 @@ def matern52(a: np.ndarray, b: np.ndarray, lengths: np.ndarray) -> np.ndarray:
     return (1.0 + _SQRT5 * d + 5.0 / 3.0 * d * d) * np.exp(-_SQRT5 * d)
 
 
-class OutputWarp:
-    """The copula warp y -> z of J mean returns (module docstring): increasing, piecewise linear.
-
-    Parameters
-    ----------
-    y : ndarray, shape (J,)
-        The mean returns; at least two distinct values.
-    """
-
-    def __init__(self, y: np.ndarray):
-        y = np.asarray(y, dtype=float)
-        J = y.size
-        ranks = np.argsort(np.argsort(y, kind="stable"), kind="stable")
-        z = norm.ppf((ranks + 0.5) / J)
-        ys = np.unique(y)
-        if ys.size < 2:
-            raise ValueError("the copula warp needs at least two distinct values")
-        self.y = ys
-        self.z = np.array([z[y == v].mean() for v in ys])  # ties share their mean score
-        k = max(2, int(np.ceil(0.1 * ys.size)))
-        k = min(k, ys.size)
-        self.slope_low = (self.z[k - 1] - self.z[0]) / (self.y[k - 1] - self.y[0])  # dz/dy below the data
-        self.slope_high = (self.z[-1] - self.z[-k]) / (self.y[-1] - self.y[-k])  # dz/dy above it
-
-    def forward(self, y: np.ndarray) -> np.ndarray:
-        """z of returns ``y`` (any shape)."""
-        y = np.asarray(y, dtype=float)
-        z = np.interp(y, self.y, self.z)
-        z = np.where(y < self.y[0], self.z[0] + (y - self.y[0]) * self.slope_low, z)
-        return np.where(y > self.y[-1], self.z[-1] + (y - self.y[-1]) * self.slope_high, z)
-
-    def inverse(self, z: np.ndarray) -> np.ndarray:
-        """Returns of latent values ``z`` (any shape)."""
-        z = np.asarray(z, dtype=float)
-        y = np.interp(z, self.z, self.y)
-        y = np.where(z < self.z[0], self.y[0] + (z - self.z[0]) / self.slope_low, y)
-        return np.where(z > self.z[-1], self.y[-1] + (z - self.z[-1]) / self.slope_high, y)
-
-
-_GH_X, _GH_W = np.polynomial.hermite_e.hermegauss(40)
-_GH_W = _GH_W / _GH_W.sum()  # E[f(Z)], Z ~ N(0, 1), as sum_k w_k f(x_k)
-
-
 class PolicyGP:
     """GP regression of mean returns on theta within a box.
 
@@ -112,17 +55,11 @@ class PolicyGP:
     ----------
     low, high : ndarray, shape (n,)
         The box.
-    warp : {"none", "copula"}
-        Targets standardised, or replaced by their normal scores (module docstring).
     """
 
-    def __init__(self, low: np.ndarray, high: np.ndarray, warp: str = "none"):
-        if warp not in ("none", "copula"):
-            raise ValueError(f"warp must be 'none' or 'copula', got {warp!r}")
+    def __init__(self, low: np.ndarray, high: np.ndarray):
         self.low = np.asarray(low, dtype=float)
         self.high = np.asarray(high, dtype=float)
-        self.warp_kind = warp
-        self.warp: OutputWarp | None = None
 
     def _unit(self, theta: np.ndarray) -> np.ndarray:
         return (np.atleast_2d(theta) - self.low) / (self.high - self.low)
@@ -131,13 +68,9 @@ class PolicyGP:
         """Fit to policies ``thetas`` (J, n) with mean returns (J,) and their standard errors (J,)."""
         X = self._unit(thetas)
         y = np.asarray(means, dtype=float)
-        sems = np.asarray(sems, dtype=float)
-        self.warp = OutputWarp(y) if self.warp_kind == "copula" and np.unique(y).size >= 2 else None
-        if self.warp is not None:  # normal scores; each s.e. through the warp
-            y, sems = self.warp.forward(y), 0.5 * (self.warp.forward(y + sems) - self.warp.forward(y - sems))
         self.mu, self.sd = float(np.mean(y)), float(np.std(y)) or 1.0
         z = (y - self.mu) / self.sd
-        floor = (sems / self.sd) ** 2
+        floor = (np.asarray(sems, dtype=float) / self.sd) ** 2
         n = X.shape[1]
 
         def nll(p):
@@ -164,42 +97,19 @@ class PolicyGP:
         self.best = float(np.max(z))
         return self
 
-    def predict_latent(self, theta: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """Posterior mean and standard deviation in the model's standardised (warped) units, shapes (K,)."""
+    def predict(self, theta: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Posterior mean and standard deviation of the (noise-free) mean return, shapes (K,)."""
         Xs = self._unit(theta)
         ks = self.signal * matern52(Xs, self.X, self.lengths)
         mean = ks @ self._alpha
         v = linalg.cho_solve(self._chol, ks.T)
         var = np.maximum(self.signal - np.sum(ks * v.T, axis=1), 1e-12)
-        return mean, np.sqrt(var)
-
-    def _return_samples(self, theta: np.ndarray) -> np.ndarray:
-        """Gauss-Hermite nodes of the predictive mean return, shape (K, 40) (warped model)."""
-        m, s = self.predict_latent(theta)
-        return self.warp.inverse(self.mu + self.sd * (m[:, None] + s[:, None] * _GH_X))
-
-    def predict(self, theta: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """Posterior mean and standard deviation of the (noise-free) mean return in return units, shapes (K,)."""
-        if self.warp is None:
-            m, s = self.predict_latent(theta)
-            return self.mu + self.sd * m, self.sd * s
-        y = self._return_samples(theta)
-        mean = y @ _GH_W
-        return mean, np.sqrt(np.maximum(((y - mean[:, None]) ** 2) @ _GH_W, 0.0))
-
-    def expected_improvement_return(self, theta: np.ndarray, xi: float = 0.01) -> np.ndarray:
-        """Expected improvement over the best observed mean return (plus ``xi`` standardised units), in return units, shape (K,)."""
-        if self.warp is None:
-            return self.sd * self.expected_improvement(theta, xi)
-        best = self.warp.inverse(self.mu + self.sd * (self.best + xi))
-        return np.maximum(self._return_samples(theta) - best, 0.0) @ _GH_W
+        return self.mu + self.sd * mean, self.sd * np.sqrt(var)
 
     def expected_improvement(self, theta: np.ndarray, xi: float = 0.01) -> np.ndarray:
-        """Expected improvement over the best observed (warped) target, in standardised units, minus ``xi``; shape (K,).
-
-        The acquisition :meth:`maximise_ei` maximises; see :meth:`expected_improvement_return` for return units.
-        """
-        m, s = self.predict_latent(theta)
+        """Expected improvement over the best observed mean return (minus ``xi`` in standardised units), shape (K,)."""
+        m, s = self.predict(theta)
+        m, s = (m - self.mu) / self.sd, s / self.sd
         imp = m - self.best - xi
         zz = imp / s
         return imp * norm.cdf(zz) + s * norm.pdf(zz)

@@ -147,7 +147,8 @@ def test_improved_compares_the_best_policy_with_the_first_by_standard_errors():
 
 
 @pytest.mark.parametrize("gate, improved, ei, global_step", [
-    ("improved", False, 0.0, 1.0),  # not yet improved: every stalled local step becomes a GP step
+    ("improved", False, 1e-30, 1.0),  # not yet improved: every stalled local step becomes a GP step ...
+    ("improved", False, 0.0, 0.0),    # ... unless the GP expects nothing at all (EI 0 in floating point)
     ("improved", True, 0.0, 0.0),   # improved, negligible EI: the local step
     ("improved", True, 1e3, 1.0),   # improved, large EI: the GP step
     ("always", False, 0.0, 0.0),

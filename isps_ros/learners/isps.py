@@ -50,15 +50,25 @@ and changes three things:
    Tadepalli, JMLR 2014), searched in a box around the GP's best policy whose side
    (``gp_region``, a fraction of the box :func:`~isps_ros.surrogate.search_box`) doubles
    after a step that beat the best mean so far and halves after two that did not
-   (TuRBO, Eriksson et al. 2019).  Every trial of such a step joins the memory and the
+   (TuRBO, Eriksson et al. 2019).  TuRBO's rule is for noise-free objectives; once the
+   run has improved (below), a beat must be significant, ``gp_grow_z`` (2) standard
+   errors, to grow the region, and a beat within the noise neither grows nor shrinks it:
+   near LQR's optimum, beats of a few thousandths in a batch of standard error 0.02 used
+   to double the region three times in a row, until a step reached an unstable gain.
+   Before the run has improved, any beat grows it: from a failing start (cartpole) broad
+   exploration is what finds the first good region.  Every trial of such a step joins the memory and the
    importance-sampled search like any other.  Once the run has *improved* -- its best
    policy's mean return beats its first policy's by ``tr_z`` standard errors -- a global
    step also needs an expected improvement of at least ``explore_ei`` (0.01) standard
-   errors of U_hat; before that it needs none.  This is how the learner tells "flat and
-   failing" (cartpole's failing pool policies: every trial fails alike, the GP is flat,
-   and only exploring finds the good region) from "flat and good" (near LQR's optimum
-   the GP's expected improvement is 1e-11..1e-54 return units, and a GP step there only
-   spends a batch on a worse policy).  And once ``explore_harm`` global steps have
+   errors of U_hat; before that it needs only a positive one.  This is how the learner
+   tells "flat and failing" (cartpole's failing pool policies: every trial fails alike,
+   the GP is flat, and only exploring finds the good region) from "flat and good" (near
+   LQR's optimum the GP's expected improvement is 1e-11..1e-54 return units, and a GP
+   step there only spends a batch on a worse policy).  An expected improvement of exactly
+   zero in floating point (the best mean lies more than about 38 posterior standard
+   deviations above the GP's mean everywhere in the region: mountain car's batches of
+   identical -200s around a rare success) means the GP has nothing to explore, and the
+   local step, whose importance weights do see the rare successes, is taken instead.  And once ``explore_harm`` global steps have
    realised a mean below the first policy's by more than ``tr_z`` standard errors, no
    more are taken: exploration must not make the robot worse than where it started.
 
@@ -111,21 +121,18 @@ class ISPSConfig(SearchConfig):
     #: improvement there is at least this many standard errors (0: no gate)
     explore_ei: float = 0.01
     #: when the explore_ei gate applies: "improved" (once the best policy's mean beats the first policy's by
-    #: tr_z standard errors; before that, every stalled local step is replaced by a GP step) or "always"
+    #: tr_z standard errors; before that, every stalled local step is replaced by a GP step whose expected
+    #: improvement is above zero) or "always"
     explore_gate: str = "improved"
-    #: before that (explore_gate "improved"), a global step still needs this many standard errors of expected
-    #: improvement: a GP that expects nothing anywhere (EI 0 to machine precision) has nothing to explore
-    explore_ei_initial: float = 0.0
     #: stop taking global steps once this many of them realised a mean significantly (tr_z standard
     #: errors) below the first policy's (0: never stop): exploration must not make the robot worse than its start
     explore_harm: int = 2
     #: the global step's box: the testbed's pool box widened this many times (see isps_ros.surrogate.search_box)
     box_scale: float = 2.0
-    #: the GP's output warp: "none" (standardised mean returns) or "copula" (their normal scores; isps_ros.surrogate)
-    gp_warp: str = "none"
-    #: the global step's region grows after a step whose mean beat the best mean before it by this many standard
-    #: errors (0: any beat, as in TuRBO's noise-free rule)
-    gp_grow_z: float = 0.0
+    #: once the run has improved (explore_gate), the global step's region grows only after a step whose mean beat
+    #: the best mean before it by this many standard errors (a beat within the noise neither grows nor shrinks
+    #: it); before that, any beat grows it (0: always any beat, TuRBO's noise-free rule)
+    gp_grow_z: float = 2.0
     #: initial side of the global step's own trust region (TuRBO): a box around the incumbent, as a fraction of the box
     gp_region: float = 0.1
     #: smallest side of that region (fraction of the box)
@@ -143,8 +150,6 @@ class ISPSConfig(SearchConfig):
         super().__post_init__()
         if self.explore_gate not in ("improved", "always"):
             raise ValueError(f"explore_gate must be 'improved' or 'always', got {self.explore_gate!r}")
-        if self.gp_warp not in ("none", "copula"):
-            raise ValueError(f"gp_warp must be 'none' or 'copula', got {self.gp_warp!r}")
         if self.tr_metric not in ("natural", "gradient"):
             raise ValueError(f"tr_metric must be 'natural' or 'gradient', got {self.tr_metric!r}")
         if not self.tr_boundary > 0:
@@ -322,7 +327,8 @@ class TrustRegionISPSLearner(Learner):
     # ------------------------------------------------------------------ proposals
     def propose(self, memory: TrialMemory) -> Proposal:
         """The local step, unless its lower bound gains less than ``explore_below`` standard errors
-        and the GP expects at least ``explore_ei`` standard errors of improvement: then the GP step."""
+        and the GP expects at least ``explore_ei`` standard errors of improvement (before the run has
+        improved: any positive improvement): then the GP step."""
         self._calibrate(memory)
         self._calibrate_region(memory)
         self.search.radius = self.radius
@@ -341,8 +347,7 @@ class TrustRegionISPSLearner(Learner):
             improved = self.improved(memory)
             d.update({"gp_predicted": predicted, "gp_ei": ei, "improved": float(improved)})
             gated = self.config.explore_gate == "always" or improved
-            need = self.config.explore_ei if gated else self.config.explore_ei_initial
-            if (not gated and need == 0) or ei >= need * se0:
+            if (not gated and ei > 0) or (gated and ei >= self.config.explore_ei * se0):
                 _, means, sems = self.policy_means(memory)
                 b = int(np.argmax(means))
                 best, best_se = float(means[b]), float(sems[b])
@@ -385,7 +390,8 @@ class TrustRegionISPSLearner(Learner):
         return memory.policy_thetas[keep], mean[keep], np.sqrt(var[keep] / n[keep])
 
     def _calibrate_region(self, memory: TrialMemory) -> None:
-        """Resize the global step's region: grow after a step that beat the best mean, shrink after two that did not."""
+        """Resize the global step's region: grow after a step that beat the best mean (once improved: by ``gp_grow_z``
+        standard errors), shrink after two that did not beat it."""
         if self._last_global is None:
             return
         theta, best_before, best_se = self._last_global
@@ -397,12 +403,11 @@ class TrustRegionISPSLearner(Learner):
         cfg = self.config
         if means[hit[0]] < means[0] - cfg.tr_z * np.hypot(sems[hit[0]], sems[0]):
             self.harm += 1
+        beat = means[hit[0]] - best_before
         grow_z = cfg.gp_grow_z if cfg.explore_gate == "always" or self.improved(memory) else 0.0
-        if means[hit[0]] > best_before + grow_z * np.hypot(sems[hit[0]], best_se):
+        if beat > grow_z * np.hypot(sems[hit[0]], best_se):
             self.region, self._failures = min(2 * self.region, cfg.gp_region_max), 0
-        elif means[hit[0]] > best_before:  # above the best, within the noise: neither a success nor a failure
-            pass
-        else:
+        elif beat <= 0:  # (a beat within the noise is neither a success nor a failure)
             self._failures += 1
             if self._failures >= 2:
                 self.region, self._failures = max(self.region / 2, cfg.gp_region_min), 0
@@ -418,11 +423,11 @@ class TrustRegionISPSLearner(Learner):
         low, high = search_box(cfg.box_scale, memory.testbed, thetas[0])
         low, high = np.minimum(low, thetas.min(axis=0)), np.maximum(high, thetas.max(axis=0))
         rng = np.random.default_rng([self.seed, len(thetas)])
-        gp = PolicyGP(low, high, cfg.gp_warp).fit(thetas, means, sems, rng)
+        gp = PolicyGP(low, high).fit(thetas, means, sems, rng)
         incumbent = thetas[int(np.argmax(gp.predict(thetas)[0]))]
         half = 0.5 * self.region * (high - low)
         theta = gp.maximise_ei(rng, box=(np.maximum(low, incumbent - half), np.minimum(high, incumbent + half)))
-        return theta, float(gp.predict(theta)[0][0]), float(gp.expected_improvement_return(theta[None])[0])
+        return theta, float(gp.predict(theta)[0][0]), float(gp.sd * gp.expected_improvement(theta[None])[0])
 
 
 __all__ = ["ISPSConfig", "TrustRegionISPSLearner", "PessimisticSearch"]
