@@ -6,7 +6,8 @@ and prints one line per iteration: the return of the policy run (LQR: closed for
 batch's standard error, and the diagnostics of the proposal that chose it -- whether it
 was a GP step, the GP's expected improvement (return units), the start's standard error
 of U_hat, the local lower bound's gain, whether the run had improved on its first
-policy, the count of harmful GP steps and the trust region's radius.
+policy, the count of harmful GP steps, the side of the GP step's region (a fraction of its
+box) and the trust region's radius.
 
     python bench/isps_trace.py --testbed lqr --policy 9 --seed 0
     python bench/isps_trace.py --testbed lqr --policy 0 --overrides '{"explore_ei": 0}'
@@ -23,7 +24,7 @@ from isps_ros.experiment import run_metadata
 from isps_ros.learners import make_config
 from isps_ros.runner import run_in_process
 
-COLUMNS = ("global_step", "gp_ei", "start_se", "lcb_gain", "improved", "gp_harm", "tr_radius")
+COLUMNS = ("global_step", "gp_ei", "start_se", "lcb_gain", "improved", "gp_harm", "gp_region", "tr_radius")
 
 
 def trace(testbed: str, policy: int, seed: int, iterations: int, overrides: dict) -> list[tuple]:
