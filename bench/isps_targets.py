@@ -86,12 +86,11 @@ def mean_se(v) -> tuple[float, float]:
 def fresh_check(testbed: str, rows: list[dict], n: int, run: tuple[int, int]) -> tuple[float, float, float, float]:
     """The same comparison on fresh trials: the initial policy and each of the last WINDOW policies run again.
 
-    Returns the fresh means of the initial and the last policies, their difference and its s.e.
-
     A 10-trial first batch can be lucky (acrobot's returns are bimodal: balance, about 0, or
     fall, -400 to -800), so the run's own first batch is a noisy reference.  Here the initial
     policy gets ``n`` fresh trials and each of the last WINDOW policies ``n // WINDOW``;
-    generator ``np.random.default_rng([20261215, policy, seed])``.
+    generator ``np.random.default_rng([20261215, policy, seed])``.  Returns the fresh means of
+    the initial and of the last policies, their difference and its standard error.
     """
     from isps_ros import testbeds
 
@@ -112,7 +111,8 @@ def main(argv=None) -> int:
     ap.add_argument("--window", type=int, default=WINDOW,
                     help="iterations averaged for the value at a trial count (default 5; 1: that iteration alone)")
     ap.add_argument("--fresh", type=int, default=500,
-                    help="a run that ended below its first batch is checked on this many fresh trials (0: no check)")
+                    help="every isps run (not LQR) is checked again on this many fresh trials of its initial "
+                         "policy and a fifth as many of each of its last 5 policies (0: no check)")
     a = ap.parse_args(argv)
     runs = load(a.out, a.seed)
     print(wall_times(a.out))

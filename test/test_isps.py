@@ -295,6 +295,20 @@ def test_isps_takes_its_trust_region_back_on_resume():
         assert fresh._last[1] == pytest.approx(report.next_diagnostics["u_hat"])
 
 
+def test_isps_takes_a_pending_global_step_back_on_resume_with_its_reference():
+    values = {"global_step": 1.0, "theta_K1": 0.5, "theta_K2": -1.0, "gp_best_before": -3.0,
+              "gp_best_before_se": 0.25, "gp_region": 0.4, "gp_failures": 1.0}
+    fresh = make_learner("isps", TB.policy, np.random.default_rng(0))
+    fresh.restore(values)
+    theta, best, best_se = fresh._last_global
+    np.testing.assert_array_equal(theta, [0.5, -1.0])
+    assert (best, best_se, fresh.region, fresh._failures) == (-3.0, 0.25, 0.4, 1)
+    del values["gp_best_before_se"]  # a bag recorded before gp_grow_z: the best's s.e. is taken as 0
+    older = make_learner("isps", TB.policy, np.random.default_rng(0))
+    older.restore(values)
+    assert older._last_global[2] == 0.0
+
+
 def test_isps_final_policy_is_never_an_exploratory_step():
     sessions = []
     run_in_process("cartpole", "isps", initial_policy=0, iterations=8, seed=0, sim_seed=0, per_trial=False,

@@ -56,8 +56,8 @@ and changes three things:
    near LQR's optimum, beats of a few thousandths in a batch of standard error 0.02 used
    to double the region three times in a row, until a step reached an unstable gain.
    Before the run has improved, any beat grows it: from a failing start (cartpole) broad
-   exploration is what finds the first good region.  Every trial of such a step joins the memory and the
-   importance-sampled search like any other.  Once the run has *improved* -- its best
+   exploration is what finds the first good region.  Every trial of such a step joins the
+   memory and the importance-sampled search like any other.  Once the run has *improved* -- its best
    policy's mean return beats its first policy's by ``tr_z`` standard errors -- a global
    step also needs an expected improvement of at least ``explore_ei`` (0.01) standard
    errors of U_hat; before that it needs only a positive one.  This is how the learner
@@ -68,9 +68,10 @@ and changes three things:
    zero in floating point (the best mean lies more than about 38 posterior standard
    deviations above the GP's mean everywhere in the region: mountain car's batches of
    identical -200s around a rare success) means the GP has nothing to explore, and the
-   local step, whose importance weights do see the rare successes, is taken instead.  And once ``explore_harm`` global steps have
-   realised a mean below the first policy's by more than ``tr_z`` standard errors, no
-   more are taken: exploration must not make the robot worse than where it started.
+   local step, whose importance weights do see the rare successes, is taken instead.  And
+   once ``explore_harm`` global steps have realised a mean below the first policy's by more
+   than ``tr_z`` standard errors, no more are taken: exploration must not make the robot
+   worse than where it started.
 
 The final policy (:meth:`recommend`, what the run hands over) is never a global step: it
 is the local search's best lower bound.  The trust region's state is in every proposal's
@@ -312,7 +313,8 @@ class TrustRegionISPSLearner(Learner):
         if values.get("global_step") == 1.0:
             try:
                 theta = np.array([float(values[f"theta_{n}"]) for n in self.policy.param_names])
-                self._last_global = (theta, float(values["gp_best_before"]), float(values.get("gp_best_before_se", 0.0)))
+                self._last_global = (theta, float(values["gp_best_before"]),
+                                     float(values.get("gp_best_before_se", 0.0)))  # older bags: no s.e.
             except (KeyError, TypeError, ValueError):
                 pass
             return
@@ -353,8 +355,9 @@ class TrustRegionISPSLearner(Learner):
                 best, best_se = float(means[b]), float(sems[b])
                 self._last, self._last_global = None, (np.array(theta), best, best_se)
                 e = est.evaluate(theta)
-                d.update({"global_step": 1.0, "predicted": predicted, "gp_best_before": best, "gp_best_before_se": best_se,
-                          "u_hat": float(e.u_hat[0]), "ess": float(e.ess[0]), "tr_divergence": float("nan")})
+                d.update({"global_step": 1.0, "predicted": predicted, "gp_best_before": best,
+                          "gp_best_before_se": best_se, "u_hat": float(e.u_hat[0]), "ess": float(e.ess[0]),
+                          "tr_divergence": float("nan")})
                 return Proposal(theta, self.config.trials_per_iteration, d)
         div = float(self.search.divergence(est, result.theta)[0]) if result.inner_iterations else 0.0
         self._last = (np.array(result.theta), float(result.u_hat), div)
