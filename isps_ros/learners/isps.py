@@ -217,7 +217,7 @@ class PessimisticSearch(ESSSearch):
         return g if self._fisher is None else self._fisher(g)
 
     def first_step(self, g: np.ndarray, d: np.ndarray, slope: float) -> float:
-        if d is g:
+        if self._fisher is None:  # steepest ascent: ours's first step
             return super().first_step(g, d, slope)
         return float(np.sqrt(2.0 * self.radius / slope))  # d^T F d = g^T F^-1 g = slope: on the KL boundary
 
@@ -348,7 +348,7 @@ class TrustRegionISPSLearner(Learner):
             theta, predicted, ei = self._global_step(memory)
             improved = self.improved(memory)
             d.update({"gp_predicted": predicted, "gp_ei": ei, "improved": float(improved)})
-            gated = self.config.explore_gate == "always" or improved
+            gated = self.gated(improved)
             if (not gated and ei > 0) or (gated and ei >= self.config.explore_ei * se0):
                 _, means, sems = self.policy_means(memory)
                 b = int(np.argmax(means))
@@ -379,6 +379,13 @@ class TrustRegionISPSLearner(Learner):
         b = int(np.argmax(means))
         return bool(means[b] - means[0] > self.config.tr_z * np.hypot(sems[b], sems[0]))
 
+    def gated(self, improved: bool) -> bool:
+        """Does exploration have to prove itself (the EI gate, significant beats to grow the region)?
+
+        Once the run has improved on its first policy, or always with ``explore_gate`` "always".
+        """
+        return self.config.explore_gate == "always" or improved
+
     def policy_means(self, memory: TrialMemory) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Every past policy's theta (J, n), mean return (J,) and its standard error (J,)."""
         R = memory.returns(self.config.gamma)
@@ -407,7 +414,7 @@ class TrustRegionISPSLearner(Learner):
         if means[hit[0]] < means[0] - cfg.tr_z * np.hypot(sems[hit[0]], sems[0]):
             self.harm += 1
         beat = means[hit[0]] - best_before
-        grow_z = cfg.gp_grow_z if cfg.explore_gate == "always" or self.improved(memory) else 0.0
+        grow_z = cfg.gp_grow_z if self.gated(self.improved(memory)) else 0.0
         if beat > grow_z * np.hypot(sems[hit[0]], best_se):
             self.region, self._failures = min(2 * self.region, cfg.gp_region_max), 0
         elif beat <= 0:  # (a beat within the noise is neither a success nor a failure)
