@@ -161,7 +161,9 @@ class Estimate:
     u_hat_plain : ndarray, shape (K,)
         The same estimate without the baseline term.
     se : ndarray, shape (K,) or None
-        A standard error of the trajectory weighted-IS estimate at theta, the larger of
+        A standard error of the weighted-IS estimate at theta.  With the estimator's
+        ``se_form`` "trajectory" (the default) it is that of the trajectory estimate,
+        the larger of
 
         * the delta-method one, sqrt(sum_i w~_i^2 (R_i - U_plain)^2) / N (w~ the
           mean-1 trajectory weights), and
@@ -170,6 +172,29 @@ class Estimate:
           n_j / (n_j - 1) correction): the per-trial noise at theta, which never
           compares R_i with the estimate, so a few agreeing lucky trials that carry
           all the weight cannot make it small.
+
+        With ``se_form`` "per_decision" it is that of the per-decision estimate
+        (eq. 3.2), whose step-t reward carries only the prefix weight w~_it (mean-1 per
+        step), the larger of
+
+        * the delta-method one, sqrt(sum_i e_i^2) / N with
+          e_i = sum_t w~_it (r_it - U_plain,t), and
+        * s(theta) / sqrt(ESS_pd), the per-decision ESS
+
+              ESS_pd = N^2 1^T C 1 / sum_i w~_i^T C w~_i      (w~_i = (w~_i1..w~_iT))
+
+          with C (T, T) the covariance of the per-step rewards' deviations from their
+          own policy's step means, pooled over the memory: a move that changes only
+          late prefix weights costs ESS_pd only as much as the noise of the late
+          rewards is worth.
+
+        Both forms coincide when every prefix weight of a trial equals its trajectory
+        weight (e.g. at the only policy in memory).
+
+        With the estimator's ``se_noise`` "policy" (default "trial"), d_i^2 in s(theta)
+        is replaced by the mean of d^2 over the trials of trial i's policy: the trials
+        that weigh most at a theta better than their policies are those that beat their
+        policy's mean, and their own d_i^2 carries that improvement as if it were noise.
     """
 
     u_hat: np.ndarray
@@ -232,10 +257,25 @@ class ReturnEstimator:
     config : EstimatorConfig
     """
 
-    def __init__(self, policy: Policy, memory: TrialMemory, config: EstimatorConfig | None = None):
+    #: the standard errors :attr:`Estimate.se` can take (see there)
+    SE_FORMS = ("trajectory", "per_decision")
+
+    #: how the per-trial noise s(theta) of :attr:`Estimate.se` is weighted (see there)
+    SE_NOISES = ("trial", "policy")
+
+    def __init__(self, policy: Policy, memory: TrialMemory, config: EstimatorConfig | None = None,
+                 se_form: str = "trajectory", se_noise: str = "trial"):
+        if se_form not in self.SE_FORMS:
+            raise ValueError(f"se_form must be one of {self.SE_FORMS}, got {se_form!r}")
+        if se_noise not in self.SE_NOISES:
+            raise ValueError(f"se_noise must be one of {self.SE_NOISES}, got {se_noise!r}")
         self.policy = policy
         self.memory = memory
         self.config = config or EstimatorConfig()
+        #: which standard error :meth:`evaluate` reports (:attr:`Estimate.se`)
+        self.se_form = se_form
+        #: which per-trial noise s(theta) it uses (:attr:`Estimate.se`)
+        self.se_noise = se_noise
         self.mixture = MixtureCache(policy, memory)
         self._wis = self.config.weighting == "wis"
         self._clip = self.config.clip_to_hull and self._wis
@@ -259,6 +299,9 @@ class ReturnEstimator:
         # reward at step t >= T (after the last possible action) is weighted by the full ratio
         self._returns = rewards.sum(axis=1)
         self._within_sq = _within_policy_squared_deviations(self._returns, arr.policy_index)
+        n_j = np.bincount(arr.policy_index).astype(float)
+        self._policy_sq = (np.bincount(arr.policy_index, weights=self._within_sq) / np.maximum(n_j, 1.0))[arr.policy_index]
+        self._noise_basis = None  # per-decision ESS's noise covariance, derived on first use
         step_of_reward = np.minimum(np.arange(L), T - 1)
         # per-decision: sum rewards into their prefix step (rewards past T fold into step T-1)
         self._step_rewards = np.zeros((N, T))
@@ -389,7 +432,11 @@ class ReturnEstimator:
         log_w_prefix = self._log_w_tm(batch)  # (K, T, N)
         log_w = log_w_prefix[:, -1, :]
         ess = np.exp(log_ess(log_w))
-        se = self._standard_error(normalized_weights(log_w, axis=-1))
+        w_traj = normalized_weights(log_w, axis=-1)
+        if self.se_form == "per_decision":
+            se = self._standard_error_per_decision(w_traj, normalized_weights(log_w_prefix, axis=-1))
+        else:
+            se = self._standard_error(w_traj)
         N = log_w.shape[1]
         if cfg.estimate == "trajectory":
             w = _weights(log_w, cfg.weighting)  # (K, N)
@@ -435,8 +482,55 @@ class ReturnEstimator:
         u = w @ self._returns / N
         delta = np.sqrt(np.einsum("kn,kn->k", w * w, (self._returns - u[:, None]) ** 2)) / N
         ess = np.sum(w, axis=-1) ** 2 / np.sum(w * w, axis=-1)
-        noise = np.sqrt(np.maximum(w @ self._within_sq / N, 0.0) / ess)
+        noise = np.sqrt(np.maximum(w @ self._noise_sq() / N, 0.0) / ess)
         return np.maximum(delta, noise)
+
+    def _noise_sq(self) -> np.ndarray:
+        """Per-trial squared noise (N,) whose w~-weighted mean is s(theta)^2: d_i^2, or its policy's mean of them."""
+        return self._policy_sq if self.se_noise == "policy" else self._within_sq
+
+    def _standard_error_per_decision(self, w: np.ndarray, w_prefix: np.ndarray) -> np.ndarray:
+        """:attr:`Estimate.se` of the per-decision form; w (K, N) trajectory, w_prefix (K, T, N) prefix weights (mean 1)."""
+        N = w.shape[-1]
+        h = self._step_rewards_tm  # (T, N)
+        mu = np.einsum("ktn,tn->kt", w_prefix, h) / N
+        e = np.einsum("ktn,tn->kn", w_prefix, h) - np.einsum("ktn,kt->kn", w_prefix, mu)
+        delta = np.sqrt(np.einsum("kn,kn->k", e, e)) / N
+        B, total = self._noise_covariance_factor()
+        s2 = np.maximum(w @ self._noise_sq() / N, 0.0)
+        if total <= 0.0:  # no within-policy noise (single-trial policies, noise-free returns): s2 is 0 too
+            return delta
+        Bw = B @ w_prefix  # (K, r, N)
+        ess_pd = N * N * total / np.maximum(np.einsum("krn,krn->k", Bw, Bw), 1e-300)
+        return np.maximum(delta, np.sqrt(s2 / ess_pd))
+
+    def _noise_covariance_factor(self) -> tuple[np.ndarray, float]:
+        """B (r, T) with B^T B proportional to the within-policy step-reward covariance C, and 1^T C 1 in B's units.
+
+        The deviations of the per-step rewards from their policy's step means (n_j / (n_j - 1)
+        corrected), reduced by an SVD to the directions holding all but 1e-6 of their energy
+        (at most 64): the per-decision ESS costs O(r T N) per theta instead of O(T^2 N).
+        """
+        if self._noise_basis is None:
+            idx = self.memory.arrays().policy_index
+            J = int(idx.max()) + 1
+            n = np.bincount(idx, minlength=J).astype(float)
+            h = self._step_rewards  # (N, T)
+            means = np.zeros((J, h.shape[1]))
+            np.add.at(means, idx, h)
+            means /= np.maximum(n, 1.0)[:, None]
+            scale = np.sqrt(np.where(n > 1, n / np.maximum(n - 1.0, 1.0), 0.0))[idx]
+            D = (h - means[idx]) * scale[:, None]
+            _, S, Vt = np.linalg.svd(D, full_matrices=False)
+            energy = S**2
+            if energy.size == 0 or energy.sum() <= 0.0:
+                self._noise_basis = (np.zeros((0, h.shape[1])), 0.0)
+            else:
+                r = int(min(np.searchsorted(np.cumsum(energy), (1.0 - 1e-6) * energy.sum()) + 1, 64, S.size))
+                B = S[:r, None] * Vt[:r]
+                one = B.sum(axis=1)
+                self._noise_basis = (B, float(one @ one))
+        return self._noise_basis
 
     def _score_buffer(self, K: int, T: int, N: int) -> np.ndarray:
         """A (K, T, N, n) scratch array for prefix scores, kept between evaluations.

@@ -40,9 +40,10 @@ def _lqr_memory(thetas, n=10, seed=0):
 # -- the standard error of the lower confidence bound -------------------------------------------
 
 
-def test_standard_error_is_the_delta_method_one_when_it_dominates():
+@pytest.mark.parametrize("se_noise", ReturnEstimator.SE_NOISES)
+def test_standard_error_is_the_larger_of_the_delta_method_one_and_the_noise_floor(se_noise):
     mem = memory_from([(0.0, 0.0), (1.0, -0.5)], 30, np.random.default_rng(1))
-    est = ReturnEstimator(POLICY, mem, EstimatorConfig(estimate="trajectory", baseline_depth=0))
+    est = ReturnEstimator(POLICY, mem, EstimatorConfig(estimate="trajectory", baseline_depth=0), se_noise=se_noise)
     theta = np.array([0.5, -0.2])
     e = est.evaluate(theta)
     log_w = est.log_weights(theta)
@@ -56,8 +57,12 @@ def test_standard_error_is_the_delta_method_one_when_it_dominates():
     for j in np.unique(idx):
         r = R[idx == j]
         d2[idx == j] = r.size / (r.size - 1) * (r - r.mean()) ** 2
+        if se_noise == "policy":  # every trial of policy j carries policy j's mean squared deviation
+            d2[idx == j] = np.mean(d2[idx == j])
     noise = np.sqrt(np.mean(w * d2) / (w.sum() ** 2 / np.sum(w**2)))
     assert e.se[0] == pytest.approx(max(delta, noise), rel=1e-10)
+    other = ReturnEstimator(POLICY, mem, est.config, se_noise=({"trial", "policy"} - {se_noise}).pop())
+    assert other.evaluate(theta).se[0] != pytest.approx(e.se[0], rel=1e-6)  # the two noise floors differ here
 
 
 def test_standard_error_covers_the_spread_of_the_estimate_over_seeds():
@@ -74,16 +79,82 @@ def test_standard_error_covers_the_spread_of_the_estimate_over_seeds():
     assert 0.6 < ratio < 1.5, ratio
 
 
-def test_standard_error_moves_with_the_rewards_scale_not_their_shift():
+@pytest.mark.parametrize("se_form", ReturnEstimator.SE_FORMS)
+def test_standard_error_moves_with_the_rewards_scale_not_their_shift(se_form):
     mem = _lqr_memory([THETA0, THETA0 + 0.3])
     shifted, scaled = TrialMemory("lqr", 2), TrialMemory("lqr", 2)
     for t in mem.trials:
         shifted.add(dataclasses.replace(t, rewards=np.asarray(t.rewards) + 5.0))
         scaled.add(dataclasses.replace(t, rewards=3.0 * np.asarray(t.rewards)))
     theta = THETA0 + 0.1
-    se = [ReturnEstimator(TB.policy, m).evaluate(theta).se[0] for m in (mem, shifted, scaled)]
+    se = [ReturnEstimator(TB.policy, m, se_form=se_form).evaluate(theta).se[0] for m in (mem, shifted, scaled)]
     assert se[1] == pytest.approx(se[0], rel=1e-9)
     assert se[2] == pytest.approx(3 * se[0], rel=1e-9)
+
+
+def test_per_decision_standard_error_is_the_trajectory_one_at_the_only_policy():
+    # every prefix weight is 1 there, so the per-decision ESS is N and e_i = R_i - U
+    mem = _lqr_memory([THETA0], n=25)
+    se = [ReturnEstimator(TB.policy, mem, se_form=f).evaluate(THETA0).se[0] for f in ReturnEstimator.SE_FORMS]
+    assert se[0] > 0
+    assert se[1] == pytest.approx(se[0], rel=1e-9)
+
+
+def test_per_decision_standard_error_against_brute_force():
+    mem = _lqr_memory([THETA0, THETA0 + np.array([0.4, -0.3]), THETA0 + np.array([-0.2, 0.5])], n=8, seed=3)
+    est = ReturnEstimator(TB.policy, mem, se_form="per_decision")
+    theta = THETA0 + np.array([0.1, 0.2])
+    lw = est.log_weights(theta, prefix=True)  # (N, T)
+    W = np.exp(lw - lw.max(axis=0))
+    W = W / W.mean(axis=0)  # mean-1 per step
+    H = est._step_rewards  # (N, T)
+    N, T = H.shape
+    mu = (W * H).mean(axis=0)
+    delta = np.sqrt(sum(np.sum(W[i] * (H[i] - mu)) ** 2 for i in range(N))) / N
+    idx = mem.arrays().policy_index
+    D, d2 = np.zeros((N, T)), np.zeros(N)
+    R = mem.returns()
+    for j in np.unique(idx):
+        m = idx == j
+        c = m.sum() / (m.sum() - 1)
+        D[m] = np.sqrt(c) * (H[m] - H[m].mean(axis=0))
+        d2[m] = c * (R[m] - R[m].mean()) ** 2
+    C = D.T @ D  # the pooled covariance up to a factor, which cancels in ESS_pd
+    ess_pd = N**2 * np.sum(C) / sum(W[i] @ C @ W[i] for i in range(N))
+    noise = np.sqrt(np.mean(W[:, -1] * d2) / ess_pd)
+    assert est.evaluate(theta).se[0] == pytest.approx(max(delta, noise), rel=1e-6)
+    assert ess_pd > float(est.ess(theta))  # the horizon-aware ESS: prefixes are closer to the mixture
+
+
+def test_per_decision_standard_error_is_tighter_than_the_trajectory_one_and_still_covers_the_spread():
+    # LQR: a target narrower than the two policies in memory (the move that shrinks sigma);
+    # over independent memories the per-decision estimate's spread stays below the reported
+    # per-decision s.e., which stays below the trajectory one
+    a, b, target = lqr_theta(-0.4, 0.3), lqr_theta(-0.5, 0.25), lqr_theta(-0.45, 0.2)
+    cfg = EstimatorConfig(baseline_depth=0)
+    us, se_pd, se_traj = [], [], []
+    for s in range(60):
+        est = ReturnEstimator(TB.policy, _lqr_memory([a, b], n=30, seed=s), cfg, se_form="per_decision")
+        e = est.evaluate(target)
+        us.append(e.u_hat[0])
+        se_pd.append(e.se[0])
+        est.se_form = "trajectory"
+        se_traj.append(est.evaluate(target).se[0])
+    assert np.std(us) < np.mean(se_pd) < 0.9 * np.mean(se_traj)
+
+
+def test_se_form_is_validated():
+    with pytest.raises(ValueError, match="se_form"):
+        ReturnEstimator(TB.policy, _lqr_memory([THETA0], n=2), se_form="bootstrap")
+    with pytest.raises(ValueError, match="se_form"):
+        make_config("isps", se_form="bootstrap")
+    with pytest.raises(ValueError, match="se_noise"):
+        ReturnEstimator(TB.policy, _lqr_memory([THETA0], n=2), se_noise="robust")
+    with pytest.raises(ValueError, match="se_noise"):
+        make_config("isps", se_noise="robust")
+    with pytest.raises(ValueError, match="needs estimate 'per_decision'"):
+        make_config("isps", se_form="per_decision", estimate="trajectory")
+    assert make_config("isps", se_form="per_decision").se_form == "per_decision"
 
 
 # -- the trust region ----------------------------------------------------------------------------

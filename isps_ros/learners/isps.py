@@ -22,6 +22,9 @@ and changes three things:
    the ESS, i.e. the Renyi-2 divergence between pi_theta and the mixture of past policies
    (ESS ~= N / exp(D_2)): the POIS bound (Metelli et al. 2018) with the return's noise in
    place of its range.  LCB moves with the rewards as U does (shift- and scale-equivariant).
+   ``se_form`` "per_decision" takes the standard error of the per-decision estimate instead
+   (prefix weights, per-decision ESS; :attr:`~isps_ros.estimators.Estimate.se`): nearer LQR's
+   optimum, and fewer GP steps, which costs cartpole (docs/results.md): not the default.
 
 2. **A trust region that calibrates itself** (:class:`PessimisticSearch`).  Each ascent
    may move at most ``radius`` nats of trajectory KL divergence from its start, estimated
@@ -88,7 +91,7 @@ from dataclasses import dataclass
 import numpy as np
 from scipy import linalg
 
-from isps_ros.estimators import Estimate, log_ess
+from isps_ros.estimators import Estimate, ReturnEstimator, log_ess
 from isps_ros.learners.base import Learner, Proposal
 from isps_ros.policies import Policy
 from isps_ros.surrogate import PolicyGP, search_box
@@ -106,6 +109,13 @@ class ISPSConfig(SearchConfig):
     max_backtracks: int = 5
     #: pessimism: the objective is U_hat - lcb_lambda * se(theta) (Estimate.se, a standard error of U_hat)
     lcb_lambda: float = 1.0
+    #: which standard error se(theta) is: "trajectory" (from the whole-trajectory weights and their ESS) or
+    #: "per_decision" (that of the per-decision estimate: prefix weights and the per-decision ESS; Estimate.se)
+    se_form: str = "trajectory"
+    #: the per-trial noise s(theta) in se(theta): "trial" (each trial's squared deviation from its policy's mean
+    #: return, weighted at theta) or "policy" (its policy's mean squared deviation, so a trial that beat its
+    #: policy's mean adds no noise of its own; Estimate.se)
+    se_noise: str = "trial"
     #: initial trust-region radius: trajectory KL divergence from the ascent's start, in nats
     tr_radius: float = 1.0
     #: smallest trust-region radius (nats)
@@ -151,6 +161,12 @@ class ISPSConfig(SearchConfig):
         super().__post_init__()
         if self.explore_gate not in ("improved", "always"):
             raise ValueError(f"explore_gate must be 'improved' or 'always', got {self.explore_gate!r}")
+        if self.se_form not in ReturnEstimator.SE_FORMS:
+            raise ValueError(f"se_form must be one of {ReturnEstimator.SE_FORMS}, got {self.se_form!r}")
+        if self.se_noise not in ReturnEstimator.SE_NOISES:
+            raise ValueError(f"se_noise must be one of {ReturnEstimator.SE_NOISES}, got {self.se_noise!r}")
+        if self.se_form == "per_decision" and self.estimate != "per_decision":
+            raise ValueError("se_form 'per_decision' needs estimate 'per_decision'")
         if self.tr_metric not in ("natural", "gradient"):
             raise ValueError(f"tr_metric must be 'natural' or 'gradient', got {self.tr_metric!r}")
         if not self.tr_boundary > 0:
@@ -191,6 +207,11 @@ class PessimisticSearch(ESSSearch):
         self._centre: tuple[np.ndarray, np.ndarray] | None = None  # (trial rows, their log w at the start)
         self._fisher = None  # g -> F^-1 g at the current ascent's start
         self._last_divergence = 0.0
+
+    def estimator(self, memory: TrialMemory) -> ReturnEstimator:
+        est = super().estimator(memory)
+        est.se_form, est.se_noise = self.config.se_form, self.config.se_noise
+        return est
 
     def objective(self, e: Estimate) -> np.ndarray:
         with np.errstate(divide="ignore"):
