@@ -190,11 +190,6 @@ class Estimate:
 
         Both forms coincide when every prefix weight of a trial equals its trajectory
         weight (e.g. at the only policy in memory).
-
-        With the estimator's ``se_noise`` "policy" (default "trial"), d_i^2 in s(theta)
-        is replaced by the mean of d^2 over the trials of trial i's policy: the trials
-        that weigh most at a theta better than their policies are those that beat their
-        policy's mean, and their own d_i^2 carries that improvement as if it were noise.
     """
 
     u_hat: np.ndarray
@@ -260,22 +255,15 @@ class ReturnEstimator:
     #: the standard errors :attr:`Estimate.se` can take (see there)
     SE_FORMS = ("trajectory", "per_decision")
 
-    #: how the per-trial noise s(theta) of :attr:`Estimate.se` is weighted (see there)
-    SE_NOISES = ("trial", "policy")
-
     def __init__(self, policy: Policy, memory: TrialMemory, config: EstimatorConfig | None = None,
-                 se_form: str = "trajectory", se_noise: str = "trial"):
+                 se_form: str = "trajectory"):
         if se_form not in self.SE_FORMS:
             raise ValueError(f"se_form must be one of {self.SE_FORMS}, got {se_form!r}")
-        if se_noise not in self.SE_NOISES:
-            raise ValueError(f"se_noise must be one of {self.SE_NOISES}, got {se_noise!r}")
         self.policy = policy
         self.memory = memory
         self.config = config or EstimatorConfig()
         #: which standard error :meth:`evaluate` reports (:attr:`Estimate.se`)
         self.se_form = se_form
-        #: which per-trial noise s(theta) it uses (:attr:`Estimate.se`)
-        self.se_noise = se_noise
         self.mixture = MixtureCache(policy, memory)
         self._wis = self.config.weighting == "wis"
         self._clip = self.config.clip_to_hull and self._wis
@@ -299,8 +287,6 @@ class ReturnEstimator:
         # reward at step t >= T (after the last possible action) is weighted by the full ratio
         self._returns = rewards.sum(axis=1)
         self._within_sq = _within_policy_squared_deviations(self._returns, arr.policy_index)
-        n_j = np.bincount(arr.policy_index).astype(float)
-        self._policy_sq = (np.bincount(arr.policy_index, weights=self._within_sq) / np.maximum(n_j, 1.0))[arr.policy_index]
         self._noise_basis = None  # per-decision ESS's noise covariance, derived on first use
         step_of_reward = np.minimum(np.arange(L), T - 1)
         # per-decision: sum rewards into their prefix step (rewards past T fold into step T-1)
@@ -482,12 +468,8 @@ class ReturnEstimator:
         u = w @ self._returns / N
         delta = np.sqrt(np.einsum("kn,kn->k", w * w, (self._returns - u[:, None]) ** 2)) / N
         ess = np.sum(w, axis=-1) ** 2 / np.sum(w * w, axis=-1)
-        noise = np.sqrt(np.maximum(w @ self._noise_sq() / N, 0.0) / ess)
+        noise = np.sqrt(np.maximum(w @ self._within_sq / N, 0.0) / ess)
         return np.maximum(delta, noise)
-
-    def _noise_sq(self) -> np.ndarray:
-        """Per-trial squared noise (N,) whose w~-weighted mean is s(theta)^2: d_i^2, or its policy's mean of them."""
-        return self._policy_sq if self.se_noise == "policy" else self._within_sq
 
     def _standard_error_per_decision(self, w: np.ndarray, w_prefix: np.ndarray) -> np.ndarray:
         """:attr:`Estimate.se` of the per-decision form; w (K, N) trajectory, w_prefix (K, T, N) prefix weights (mean 1)."""
@@ -497,10 +479,10 @@ class ReturnEstimator:
         e = np.einsum("ktn,tn->kn", w_prefix, h) - np.einsum("ktn,kt->kn", w_prefix, mu)
         delta = np.sqrt(np.einsum("kn,kn->k", e, e)) / N
         B, total = self._noise_covariance_factor()
-        s2 = np.maximum(w @ self._noise_sq() / N, 0.0)
+        s2 = np.maximum(w @ self._within_sq / N, 0.0)
         if total <= 0.0:  # no within-policy noise (single-trial policies, noise-free returns): s2 is 0 too
             return delta
-        Bw = B @ w_prefix  # (K, r, N)
+        Bw = np.einsum("rt,ktn->krn", B, w_prefix)
         ess_pd = N * N * total / np.maximum(np.einsum("krn,krn->k", Bw, Bw), 1e-300)
         return np.maximum(delta, np.sqrt(s2 / ess_pd))
 

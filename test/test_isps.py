@@ -40,10 +40,9 @@ def _lqr_memory(thetas, n=10, seed=0):
 # -- the standard error of the lower confidence bound -------------------------------------------
 
 
-@pytest.mark.parametrize("se_noise", ReturnEstimator.SE_NOISES)
-def test_standard_error_is_the_larger_of_the_delta_method_one_and_the_noise_floor(se_noise):
+def test_standard_error_is_the_larger_of_the_delta_method_one_and_the_noise_floor():
     mem = memory_from([(0.0, 0.0), (1.0, -0.5)], 30, np.random.default_rng(1))
-    est = ReturnEstimator(POLICY, mem, EstimatorConfig(estimate="trajectory", baseline_depth=0), se_noise=se_noise)
+    est = ReturnEstimator(POLICY, mem, EstimatorConfig(estimate="trajectory", baseline_depth=0))
     theta = np.array([0.5, -0.2])
     e = est.evaluate(theta)
     log_w = est.log_weights(theta)
@@ -57,12 +56,8 @@ def test_standard_error_is_the_larger_of_the_delta_method_one_and_the_noise_floo
     for j in np.unique(idx):
         r = R[idx == j]
         d2[idx == j] = r.size / (r.size - 1) * (r - r.mean()) ** 2
-        if se_noise == "policy":  # every trial of policy j carries policy j's mean squared deviation
-            d2[idx == j] = np.mean(d2[idx == j])
     noise = np.sqrt(np.mean(w * d2) / (w.sum() ** 2 / np.sum(w**2)))
     assert e.se[0] == pytest.approx(max(delta, noise), rel=1e-10)
-    other = ReturnEstimator(POLICY, mem, est.config, se_noise=({"trial", "policy"} - {se_noise}).pop())
-    assert other.evaluate(theta).se[0] != pytest.approx(e.se[0], rel=1e-6)  # the two noise floors differ here
 
 
 def test_standard_error_covers_the_spread_of_the_estimate_over_seeds():
@@ -148,10 +143,6 @@ def test_se_form_is_validated():
         ReturnEstimator(TB.policy, _lqr_memory([THETA0], n=2), se_form="bootstrap")
     with pytest.raises(ValueError, match="se_form"):
         make_config("isps", se_form="bootstrap")
-    with pytest.raises(ValueError, match="se_noise"):
-        ReturnEstimator(TB.policy, _lqr_memory([THETA0], n=2), se_noise="robust")
-    with pytest.raises(ValueError, match="se_noise"):
-        make_config("isps", se_noise="robust")
     with pytest.raises(ValueError, match="needs estimate 'per_decision'"):
         make_config("isps", se_form="per_decision", estimate="trajectory")
     assert make_config("isps", se_form="per_decision").se_form == "per_decision"

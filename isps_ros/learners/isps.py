@@ -112,10 +112,6 @@ class ISPSConfig(SearchConfig):
     #: which standard error se(theta) is: "trajectory" (from the whole-trajectory weights and their ESS) or
     #: "per_decision" (that of the per-decision estimate: prefix weights and the per-decision ESS; Estimate.se)
     se_form: str = "trajectory"
-    #: the per-trial noise s(theta) in se(theta): "trial" (each trial's squared deviation from its policy's mean
-    #: return, weighted at theta) or "policy" (its policy's mean squared deviation, so a trial that beat its
-    #: policy's mean adds no noise of its own; Estimate.se)
-    se_noise: str = "trial"
     #: initial trust-region radius: trajectory KL divergence from the ascent's start, in nats
     tr_radius: float = 1.0
     #: smallest trust-region radius (nats)
@@ -163,8 +159,6 @@ class ISPSConfig(SearchConfig):
             raise ValueError(f"explore_gate must be 'improved' or 'always', got {self.explore_gate!r}")
         if self.se_form not in ReturnEstimator.SE_FORMS:
             raise ValueError(f"se_form must be one of {ReturnEstimator.SE_FORMS}, got {self.se_form!r}")
-        if self.se_noise not in ReturnEstimator.SE_NOISES:
-            raise ValueError(f"se_noise must be one of {ReturnEstimator.SE_NOISES}, got {self.se_noise!r}")
         if self.se_form == "per_decision" and self.estimate != "per_decision":
             raise ValueError("se_form 'per_decision' needs estimate 'per_decision'")
         if self.tr_metric not in ("natural", "gradient"):
@@ -210,7 +204,7 @@ class PessimisticSearch(ESSSearch):
 
     def estimator(self, memory: TrialMemory) -> ReturnEstimator:
         est = super().estimator(memory)
-        est.se_form, est.se_noise = self.config.se_form, self.config.se_noise
+        est.se_form = self.config.se_form
         return est
 
     def objective(self, e: Estimate) -> np.ndarray:
