@@ -15,7 +15,7 @@ import pytest
 
 from isps_ros.estimators import EstimatorConfig, ReturnEstimator
 from isps_ros.learners import make_config, make_learner
-from isps_ros.learners.isps import PessimisticSearch, TrustRegionISPSLearner
+from isps_ros.learners.isps import PessimisticSearch, TrustRegionISPSLearner, incumbent_index
 from isps_ros.runner import run_in_process
 from isps_ros.session import calibration
 from isps_ros.surrogate import PolicyGP, search_box
@@ -307,6 +307,18 @@ def test_policy_gp_recovers_a_quadratic_and_its_ei_maximum_is_near_the_optimum()
     assert np.linalg.norm(x - np.array([0.7, -0.4])) < 0.3
 
 
+def test_global_step_is_centred_on_the_best_gp_mean_capped_by_the_policys_own_data():
+    # the LQR case of docs/results.md: a GP that smooths over a noisy unstable gain's batch
+    predicted = np.array([-1.0, -0.13, -0.5])
+    means = np.array([-1.1, -31.0, -0.6])
+    sems = np.array([0.1, 8.5, 0.05])
+    assert int(np.argmax(predicted)) == 1  # uncapped: the unstable gain
+    assert incumbent_index(predicted, means, sems, 2.0) == 2  # -0.13 capped at -31 + 17 = -14
+    # where the policy's own data cannot contradict the GP, the GP decides
+    assert incumbent_index(predicted, means, np.array([0.1, 20.0, 0.05]), 2.0) == 1
+    assert incumbent_index(predicted, predicted, np.zeros(3), 2.0) == 1
+
+
 def test_search_box_is_the_pool_box_widened_about_its_centre():
     low, high = search_box(2.0, "cartpole", np.zeros(5))
     np.testing.assert_allclose(low, [-10, -10, -100, -20, -0.85])
@@ -339,6 +351,20 @@ def test_isps_does_not_end_below_its_start_on_cartpole(p):
     se = np.std([t.discounted_return() for t in first.trials], ddof=1) / np.sqrt(len(first.trials))
     assert np.mean([r.mean_return for r in last]) > first.mean_return - 2 * se
 
+
+def test_isps_does_not_return_to_an_unstable_lqr_gain_once_it_has_improved():
+    # the grid's run from pool policy 8 with learner seed 5 (docs/results.md, out of sample):
+    # before the incumbent's cap its GP steps went back to the unstable gain of iteration 11
+    # (|A + L| > 1) at iterations 39, 41 and 43
+    from isps_ros.experiment import run_metadata
+    from isps_ros.testbeds.lqr import A_DYN, lqr_gain
+
+    meta = run_metadata("lqr", "isps", 8, 5, 50, 10)
+    reports = run_in_process("lqr", "isps", theta0=meta["theta0"], iterations=50, trials_per_iteration=10, seed=5,
+                             sim_seed=meta["sim_seed"], per_trial=False)
+    gains = np.array([lqr_gain(r.theta[0]) for r in reports])
+    assert np.any(np.abs(A_DYN + gains[:15]) > 1)  # the early, broad exploration does meet one
+    assert np.all(np.abs(A_DYN + gains[20:]) < 1)
 
 def test_isps_takes_its_trust_region_back_on_resume():
     sessions = []

@@ -50,7 +50,10 @@ and changes three things:
    gains less than ``explore_below`` standard errors over its start, the proposal is the
    maximiser of expected improvement under a Gaussian process over the past policies'
    mean returns (:mod:`isps_ros.surrogate`; a kernel over policies as in Wilson, Fern and
-   Tadepalli, JMLR 2014), searched in a box around the GP's best policy whose side
+   Tadepalli, JMLR 2014), searched in a box around the GP's best past policy (its
+   posterior mean capped at the policy's own mean + ``tr_z`` standard errors,
+   :func:`incumbent_index`: a GP that smooths over a bad batch cannot centre the box on
+   it) whose side
    (``gp_region``, a fraction of the box :func:`~isps_ros.surrogate.search_box`) doubles
    after a step that beat the best mean so far and halves after two that did not
    (TuRBO, Eriksson et al. 2019).  TuRBO's rule is for noise-free objectives; once the
@@ -449,10 +452,22 @@ class TrustRegionISPSLearner(Learner):
         low, high = np.minimum(low, thetas.min(axis=0)), np.maximum(high, thetas.max(axis=0))
         rng = np.random.default_rng([self.seed, len(thetas)])
         gp = PolicyGP(low, high).fit(thetas, means, sems, rng)
-        incumbent = thetas[int(np.argmax(gp.predict(thetas)[0]))]
+        incumbent = thetas[incumbent_index(gp.predict(thetas)[0], means, sems, cfg.tr_z)]
         half = 0.5 * self.region * (high - low)
         theta = gp.maximise_ei(rng, box=(np.maximum(low, incumbent - half), np.minimum(high, incumbent + half)))
         return theta, float(gp.predict(theta)[0][0]), float(gp.sd * gp.expected_improvement(theta[None])[0])
 
 
-__all__ = ["ISPSConfig", "TrustRegionISPSLearner", "PessimisticSearch"]
+def incumbent_index(predicted: np.ndarray, means: np.ndarray, sems: np.ndarray, z: float) -> int:
+    """The past policy the GP step's region is centred on: the best GP mean, capped by the policy's own data.
+
+    TuRBO centres on the best point; with noisy means that is the GP's posterior mean at the
+    past policies (shape (J,)), but a GP that smooths over a noisy outlier can rank a policy
+    whose own trials were bad first (LQR: an unstable gain, mean -31 +- 8.5 from its 10
+    trials, predicted -0.13).  So each prediction is capped at the policy's own upper bound,
+    ``means + z * sems`` (shapes (J,)), and the index of the largest capped value is returned.
+    """
+    return int(np.argmax(np.minimum(predicted, means + z * sems)))
+
+
+__all__ = ["ISPSConfig", "TrustRegionISPSLearner", "PessimisticSearch", "incumbent_index"]
