@@ -6,9 +6,10 @@ file name (same testbed, pool policy and learner seed) and prints, per testbed a
 the base's and the variant's mean return over the paired runs, the mean paired difference
 (variant - base) with its standard error, and how many runs the variant wins.  The return at
 a budget is the mean over the 5 iterations ending there (LQR: the closed form of the
-policies run), as in ``bench/isps_targets.py``.  It also prints the mean number of GP steps
-per run (a proposal whose prediction is not its own U_hat) and, for LQR, the closed-form
-return of the local and the GP steps among the policies run at iterations 16-20.
+policies run), computed by ``bench/isps_targets.py``'s ``value``.  It also prints how many
+runs differ at all, the mean number of GP steps per run (a proposal whose prediction is not
+its own U_hat) and, for LQR, the closed-form return of the local and the GP steps among the
+policies run at iterations 16-20.
 
     python bench/isps_paired.py --base runs/old_isps5 runs/fresh_s5 --variant runs/v_sepd runs/fresh_sepd
 """
@@ -16,12 +17,15 @@ from __future__ import annotations
 
 import argparse
 import math
+import sys
 from pathlib import Path
 
 import numpy as np
 
 from isps_ros import experiment as ex
-from isps_ros.testbeds.lqr import lqr_expected_return
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from isps_targets import mean_se, value  # noqa: E402
 
 BUDGETS = {"lqr": (200, 500), "cartpole": (100, 250, 500), "mountain_car": (100, 250, 500),
            "acrobot": (100, 250, 500)}
@@ -36,12 +40,10 @@ def runs(dirs: list[str], testbed: str) -> dict[str, list[dict]]:
     return out
 
 
-def returns(testbed: str, rows: list[dict]) -> np.ndarray:
-    """Per-iteration return: the closed form of the policy run (LQR) or the batch's mean return."""
-    if testbed == "lqr":
-        return np.array([float(lqr_expected_return(np.array([float(r["theta_0"]), float(r["theta_1"])])))
-                         for r in rows])
-    return np.array([float(r["mean_return"]) for r in rows])
+def same_run(a: list[dict], b: list[dict]) -> bool:
+    """Do two runs have the same rows (NaN equal to NaN)?"""
+    return len(a) == len(b) and all(x.keys() == y.keys() and all(u == v or (u != u and v != v) for u, v in
+                                                                 zip(x.values(), y.values())) for x, y in zip(a, b))
 
 
 def gp_steps(rows: list[dict]) -> np.ndarray:
@@ -60,19 +62,21 @@ def main(argv=None) -> None:
         names = sorted(set(base) & set(var))
         if not names:
             continue
-        for it in (b // 10 for b in budgets):
-            a = np.array([returns(tb, base[n])[it - 5:it].mean() for n in names])
-            b = np.array([returns(tb, var[n])[it - 5:it].mean() for n in names])
-            d = b - a
-            se = d.std(ddof=1) / np.sqrt(d.size) if d.size > 1 else float("nan")
-            print(f"{tb} at {it * 10} trials ({d.size} runs): base {a.mean():.4g}, variant {b.mean():.4g}, "
+        key = "true_return" if tb == "lqr" else "mean_return"  # LQR: the closed form of the policy run
+        for trials in budgets:
+            a = np.array([value(base[n], trials, key) for n in names])
+            b = np.array([value(var[n], trials, key) for n in names])
+            d, se = b - a, mean_se(b - a)[1]
+            print(f"{tb} at {trials} trials ({d.size} runs): base {a.mean():.4g}, variant {b.mean():.4g}, "
                   f"variant - base {d.mean():+.4g} ± {se:.3g}, variant better in {int(np.sum(d > 0))}/{d.size}")
+        changed = sum(not same_run(base[n], var[n]) for n in names)
+        print(f"{tb}: {changed} of {len(names)} runs differ between base and variant")
         for label, sets in (("base", base), ("variant", var)):
             g = [gp_steps(sets[n]) for n in names]
             line = (f"{tb} {label}: GP steps per run {np.mean([x.sum() for x in g]):.1f} "
                     f"(in the first 20 proposals {np.mean([x[:20].sum() for x in g]):.1f})")
             if tb == "lqr":
-                u = np.concatenate([returns(tb, sets[n])[15:20] for n in names])
+                u = np.array([r[key] for n in names for r in sets[n][15:20]])
                 gp = np.concatenate([x[14:19] for x in g])
                 line += (f"; iterations 16-20: {gp.mean():.0%} GP steps, closed form {u[gp].mean():.4g} (GP) "
                          f"vs {u[~gp].mean():.4g} (local)")
