@@ -267,51 +267,6 @@ def test_global_region_grows_only_after_a_significant_beat_once_improved(monkeyp
     assert learner._last_global is None
 
 
-def test_the_streak_pools_the_trials_of_global_steps_that_did_not_beat_the_best():
-    a, b, c = lqr_theta(-0.3, 0.6), lqr_theta(-0.2, 0.7), lqr_theta(-0.5, 0.3)
-    learner = TrustRegionISPSLearner(TB.policy, make_config("isps"), np.random.default_rng(0))
-    mem = _lqr_memory([THETA0, a, b, c])
-    R, idx = mem.returns(), mem.arrays().policy_index
-    _, means, _ = learner.policy_means(mem)
-    for theta, j in ((a, 1), (b, 2)):  # neither beats the best before it (set above both)
-        learner._last_global = (np.array(theta, float), float(means.max()) + 1.0, 0.0)
-        learner._calibrate_region(mem)
-    pooled = R[np.isin(idx, [1, 2])]
-    assert learner.streak[:2].tolist() == [2.0, 20.0]
-    mean, se = learner.streak_mean()
-    assert mean == pytest.approx(np.mean(pooled), rel=1e-12)
-    assert se == pytest.approx(np.std(pooled, ddof=1) / np.sqrt(20), rel=1e-9)
-    learner._last_global = (np.array(c, float), float(means[3]) - 1.0, 0.0)  # c beat the best: the streak ends
-    learner._calibrate_region(mem)
-    assert learner.streak.tolist() == [0.0] * 4
-
-
-@pytest.mark.parametrize("steps, ub_minus_lcb, global_step", [
-    (3, -0.1, 0.0),  # 3 steps in a row realised significantly below the local step's lower bound: the local step
-    (3, +0.1, 1.0),  # within tr_z standard errors of it: the GP step
-    (2, -0.1, 1.0),  # too short a streak to judge
-])
-def test_global_steps_give_way_to_the_local_step_after_a_streak_below_its_lower_bound(
-        monkeypatch, steps, ub_minus_lcb, global_step):
-    cfg = make_config("isps", explore_below=1e9, explore_streak=3)  # the local step always stalls
-    learner = TrustRegionISPSLearner(TB.policy, cfg, np.random.default_rng(0))
-    monkeypatch.setattr(learner, "_global_step", lambda m: (np.array(THETA0, float) + 0.1, -1.0, 1e3))
-    monkeypatch.setattr(learner, "improved", lambda m: False)
-    mem = _lqr_memory([THETA0])
-    lcb = learner.search.search(mem).objective
-    n, se = 30.0, 1.0  # 30 pooled trials of standard deviation se * sqrt(n)
-    mean = lcb - cfg.tr_z * se + ub_minus_lcb
-    sumsq = (n - 1) * (se * np.sqrt(n)) ** 2 + n * mean ** 2
-    learner.streak = np.array([steps, n, n * mean, sumsq])
-    assert learner.streak_mean() == pytest.approx((mean, se), rel=1e-9)
-    p = learner.propose(mem)
-    assert p.diagnostics["global_step"] == global_step
-    assert p.diagnostics["gp_streak_stop"] == 1.0 - global_step
-    fresh = make_learner("isps", TB.policy, np.random.default_rng(0))
-    fresh.restore({k: p.diagnostics[k] for k in TrustRegionISPSLearner.STREAK_KEYS})
-    np.testing.assert_array_equal(fresh.streak, learner.streak)
-
-
 def _learner_with_prediction(predicted, divergence):
     learner = TrustRegionISPSLearner(TB.policy, make_config("isps"), np.random.default_rng(0))
     learner._last = (np.array(THETA0, float), predicted, divergence)

@@ -137,10 +137,6 @@ class ISPSConfig(SearchConfig):
     #: stop taking global steps once this many of them realised a mean significantly (tr_z standard
     #: errors) below the first policy's (0: never stop): exploration must not make the robot worse than its start
     explore_harm: int = 2
-    #: once this many global steps in a row have not beaten the best mean (the streak), a global step also needs
-    #: their pooled realised mean + tr_z standard errors to reach the local step's lower bound: exploration that
-    #: has done significantly worse than the pessimistic local step gives way to it (0: no such test)
-    explore_streak: int = 0
     #: the global step's box: the testbed's pool box widened this many times (see isps_ros.surrogate.search_box)
     box_scale: float = 2.0
     #: once the run has improved (explore_gate), the global step's region grows only after a step whose mean beat
@@ -180,10 +176,8 @@ class ISPSConfig(SearchConfig):
             raise ValueError("need 0 < tr_min_radius <= tr_radius <= tr_max_radius")
         if not self.tr_factor > 1:
             raise ValueError(f"tr_factor must be > 1, got {self.tr_factor!r}")
-        for name in ("explore_harm", "explore_streak"):
-            v = getattr(self, name)
-            if int(v) != v or v < 0:
-                raise ValueError(f"{name} must be an integer >= 0, got {v!r}")
+        if int(self.explore_harm) != self.explore_harm or self.explore_harm < 0:
+            raise ValueError(f"explore_harm must be an integer >= 0, got {self.explore_harm!r}")
         if not self.gp_grow_z >= 0:
             raise ValueError(f"gp_grow_z must be >= 0, got {self.gp_grow_z!r}")
         if not self.tr_z > 0:
@@ -280,8 +274,6 @@ class TrustRegionISPSLearner(Learner):
     """
 
     config_class = ISPSConfig
-    #: diagnostics keys of the streak's state (:attr:`streak`), for :meth:`restore`
-    STREAK_KEYS = ("gp_streak", "gp_streak_n", "gp_streak_sum", "gp_streak_sumsq")
 
     def __init__(self, policy: Policy, config: ISPSConfig, rng: np.random.Generator):
         super().__init__(policy, config, rng)
@@ -294,9 +286,6 @@ class TrustRegionISPSLearner(Learner):
         self._last_global: tuple[np.ndarray, float] | None = None
         #: global steps whose realised mean was significantly below the first policy's
         self.harm = 0
-        #: the streak: global steps in a row that did not beat the best mean, and the count, sum and sum of
-        #: squares of their trials' returns (a pooled mean and standard error; kept in the diagnostics)
-        self.streak = np.zeros(4)
         #: the trust region's current radius (nats of trajectory KL)
         self.radius = float(config.tr_radius)
         #: the last local proposal: theta, the U_hat predicted for it, its KL from the ascent's start
@@ -339,9 +328,6 @@ class TrustRegionISPSLearner(Learner):
         h = values.get("gp_harm")
         if isinstance(h, (int, float)) and np.isfinite(h) and h >= 0:
             self.harm = int(h)
-        streak = [values.get(k) for k in self.STREAK_KEYS]
-        if all(isinstance(v, (int, float)) and np.isfinite(v) for v in streak):  # older bags: no streak
-            self.streak = np.array(streak, dtype=float)
         if values.get("global_step") == 1.0:
             try:
                 theta = np.array([float(values[f"theta_{n}"]) for n in self.policy.param_names])
@@ -373,14 +359,10 @@ class TrustRegionISPSLearner(Learner):
         d = result.diagnostics()
         d.update({"lcb": float(result.objective), "lcb_gain": gain, "start_se": se0, "tr_radius": self.radius,
                   "gp_region": self.region, "gp_failures": float(self._failures), "gp_harm": float(self.harm)})
-        d.update(zip(self.STREAK_KEYS, map(float, self.streak)))
         if self.last_calibration is not None:
             d["realised_last"], d["tr_z"] = self.last_calibration
         harm_stop = 0 < self.config.explore_harm <= self.harm
-        streak_stop = self.streak_stop(float(result.objective))
-        d["gp_streak_stop"] = float(streak_stop)
-        if (not gain >= self.config.explore_below * se0 and memory.n_trials >= 2 and not harm_stop
-                and not streak_stop):
+        if not gain >= self.config.explore_below * se0 and memory.n_trials >= 2 and not harm_stop:
             theta, predicted, ei = self._global_step(memory)
             improved = self.improved(memory)
             d.update({"gp_predicted": predicted, "gp_ei": ei, "improved": float(improved)})
@@ -408,24 +390,6 @@ class TrustRegionISPSLearner(Learner):
         d.update({"lcb": float(result.objective), "tr_radius": self.radius, "global_step": 0.0,
                   "predicted": float(result.u_hat)})
         return Proposal(result.theta, self.config.trials_per_iteration, d)
-
-    def streak_mean(self) -> tuple[float, float]:
-        """The pooled mean return of the streak's trials and its standard error (nan without trials)."""
-        _, n, total, sumsq = self.streak
-        if n < 2:
-            return float("nan"), float("nan")
-        mean = total / n
-        var = max(sumsq - n * mean * mean, 0.0) / (n - 1)
-        return float(mean), float(np.sqrt(var / n))
-
-    def streak_stop(self, lcb: float) -> bool:
-        """Has the streak (``explore_streak`` or more global steps in a row that did not beat the best mean)
-        realised significantly less than ``lcb``, the local step's lower bound?"""
-        k = self.config.explore_streak
-        if not 0 < k <= self.streak[0]:
-            return False
-        mean, se = self.streak_mean()
-        return bool(mean + self.config.tr_z * se < lcb)
 
     def improved(self, memory: TrialMemory) -> bool:
         """Is the best past policy's mean return above the first policy's by more than ``tr_z`` standard errors?"""
@@ -468,12 +432,6 @@ class TrustRegionISPSLearner(Learner):
         if means[hit[0]] < means[0] - cfg.tr_z * np.hypot(sems[hit[0]], sems[0]):
             self.harm += 1
         beat = means[hit[0]] - best_before
-        if beat > 0:
-            self.streak = np.zeros(4)
-        else:
-            j = np.flatnonzero(np.all(memory.policy_thetas == theta, axis=1))
-            R = memory.returns(cfg.gamma)[np.isin(memory.arrays().policy_index, j)]
-            self.streak += (1.0, R.size, float(np.sum(R)), float(np.sum(R * R)))
         grow_z = cfg.gp_grow_z if self.gated(self.improved(memory)) else 0.0
         if beat > grow_z * np.hypot(sems[hit[0]], best_se):
             self.region, self._failures = min(2 * self.region, cfg.gp_region_max), 0
