@@ -219,7 +219,7 @@ def test_global_step_gate(monkeypatch, gate, improved, ei, global_step):
     mem = _lqr_memory([THETA0])
     cfg = make_config("isps", explore_ei=0.01, explore_gate=gate, explore_below=1e9)  # the local step always stalls
     learner = TrustRegionISPSLearner(TB.policy, cfg, np.random.default_rng(0))
-    monkeypatch.setattr(learner, "_global_step", lambda m: (np.array(THETA0, float) + 0.1, -1.0, ei))
+    monkeypatch.setattr(learner, "_global_step", lambda m: (np.array(THETA0, float) + 0.1, -1.0, ei, None))
     monkeypatch.setattr(learner, "improved", lambda m: improved)
     p = learner.propose(mem)
     assert p.diagnostics["global_step"] == global_step
@@ -265,6 +265,33 @@ def test_global_region_grows_only_after_a_significant_beat_once_improved(monkeyp
     assert learner.region == pytest.approx(region)
     assert learner._failures == (1 if beat_by_se < 0 else 0)
     assert learner._last_global is None
+
+
+def test_an_exhausted_region_re_runs_its_incumbent_once(monkeypatch):
+    start, theta = THETA0, lqr_theta(-0.5, 0.3)
+    cfg = make_config("isps", explore_below=1e9, gp_region=0.025, gp_region_min=0.025)  # local step stalls
+    learner = TrustRegionISPSLearner(TB.policy, cfg, np.random.default_rng(0))
+    monkeypatch.setattr(learner, "improved", lambda m: False)
+    mem = _lqr_memory([start, theta])
+    _, means, _ = learner.policy_means(mem)
+    learner._failures = 1
+    learner._last_global = (np.array(theta, float), float(means.max()) + 1.0, 0.0)  # a second failure at the minimum
+    p = learner.propose(mem)
+    assert learner.region == pytest.approx(0.025) and p.diagnostics["gp_replicate"] == 1.0
+    incumbent = theta if means[1] > means[0] else start
+    np.testing.assert_array_equal(p.theta, incumbent)
+    assert learner._last_global is None and not learner._replicate  # a re-run is not a step of the region's search
+    again = _lqr_memory([start, theta, incumbent])  # once it has two batches it is not re-run again
+    learner._replicate = True
+    q = learner.propose(again)
+    assert q.diagnostics["gp_replicate"] == 0.0 and q.diagnostics["global_step"] == 1.0
+    assert not np.array_equal(q.theta, incumbent)
+    assert q.diagnostics["gp_replicate_next"] == 1.0  # still pending: for the next incumbent with one batch
+    fresh = make_learner("isps", TB.policy, np.random.default_rng(0))
+    fresh.restore(q.diagnostics)
+    assert fresh._replicate
+    fresh.restore(p.diagnostics)
+    assert not fresh._replicate
 
 
 def _learner_with_prediction(predicted, divergence):

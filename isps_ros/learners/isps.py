@@ -62,7 +62,14 @@ and changes three things:
    near LQR's optimum, beats of a few thousandths in a batch of standard error 0.02 used
    to double the region three times in a row, until a step reached an unstable gain.
    Before the run has improved, any beat grows it: from a failing start (cartpole) broad
-   exploration is what finds the first good region.  Every trial of such a step joins the
+   exploration is what finds the first good region.  Where TuRBO would restart, when the
+   region is at its smallest (``gp_region_min``) and two more steps fail to beat the best,
+   the next global step whose incumbent has only one batch re-runs the incumbent instead
+   (``gp_replicate``; replication, as noisy Bayesian optimisation does): the best mean of
+   10 trials is an upward-biased pick, and on acrobot it is often a batch of 10 balanced
+   trials (s.e. 0.1-1) among neighbours that fall in some of theirs, around which the
+   smallest region would explore for the rest of the run.  A re-run neither grows nor
+   shrinks the region.  Every trial of such a step joins the
    memory and the importance-sampled search like any other.  Once the run has *improved* -- its best
    policy's mean return beats its first policy's by ``tr_z`` standard errors -- a global
    step also needs an expected improvement of at least ``explore_ei`` (0.01) standard
@@ -149,6 +156,10 @@ class ISPSConfig(SearchConfig):
     gp_region_min: float = 0.025
     #: largest side of that region (fraction of the box)
     gp_region_max: float = 1.0
+    #: once the region is at its smallest and two more global steps fail to beat the best, the next global
+    #: step whose incumbent (the region's centre) has only one batch runs that policy again (noisy BO's
+    #: replication: a lucky batch must be measured again before the search stays centred on it)
+    gp_replicate: bool = True
 
     #: step direction in the trust region: "natural" (F^-1 g, F the trajectory Fisher information at the
     #: ascent's start; first trial step on the KL boundary) or "gradient" (steepest ascent in parameter units)
@@ -284,6 +295,8 @@ class TrustRegionISPSLearner(Learner):
         self.region = float(config.gp_region)
         self._failures = 0
         self._last_global: tuple[np.ndarray, float] | None = None
+        #: the next global step whose incumbent has one batch re-runs it (gp_replicate)
+        self._replicate = False
         #: global steps whose realised mean was significantly below the first policy's
         self.harm = 0
         #: the trust region's current radius (nats of trajectory KL)
@@ -328,6 +341,7 @@ class TrustRegionISPSLearner(Learner):
         h = values.get("gp_harm")
         if isinstance(h, (int, float)) and np.isfinite(h) and h >= 0:
             self.harm = int(h)
+        self._replicate = values.get("gp_replicate_next") == 1.0  # older bags: none pending
         if values.get("global_step") == 1.0:
             try:
                 theta = np.array([float(values[f"theta_{n}"]) for n in self.policy.param_names])
@@ -363,7 +377,7 @@ class TrustRegionISPSLearner(Learner):
             d["realised_last"], d["tr_z"] = self.last_calibration
         harm_stop = 0 < self.config.explore_harm <= self.harm
         if not gain >= self.config.explore_below * se0 and memory.n_trials >= 2 and not harm_stop:
-            theta, predicted, ei = self._global_step(memory)
+            theta, predicted, ei, rep = self._global_step(memory)
             improved = self.improved(memory)
             d.update({"gp_predicted": predicted, "gp_ei": ei, "improved": float(improved)})
             gated = self.gated(improved)
@@ -372,12 +386,18 @@ class TrustRegionISPSLearner(Learner):
                 b = int(np.argmax(means))
                 best, best_se = float(means[b]), float(sems[b])
                 self._last, self._last_global = None, (np.array(theta), best, best_se)
+                if rep is not None:  # re-run the incumbent: not a step of the region's search
+                    theta, predicted = rep
+                    self._last_global, self._replicate = None, False
+                d["gp_replicate"] = float(rep is not None)
+                d["gp_replicate_next"] = float(self._replicate)
                 e = est.evaluate(theta)
                 d.update({"global_step": 1.0, "predicted": predicted, "gp_best_before": best,
                           "gp_best_before_se": best_se, "u_hat": float(e.u_hat[0]), "ess": float(e.ess[0]),
                           "tr_divergence": float("nan")})
                 return Proposal(theta, self.config.trials_per_iteration, d)
         div = float(self.search.divergence(est, result.theta)[0]) if result.inner_iterations else 0.0
+        d["gp_replicate_next"] = float(self._replicate)
         self._last = (np.array(result.theta), float(result.u_hat), div)
         d.update({"global_step": 0.0, "predicted": float(result.u_hat), "tr_divergence": div})
         return Proposal(result.theta, self.config.trials_per_iteration, d)
@@ -438,13 +458,17 @@ class TrustRegionISPSLearner(Learner):
         elif beat <= 0:  # (a beat within the noise is neither a success nor a failure)
             self._failures += 1
             if self._failures >= 2:
+                if self.region <= cfg.gp_region_min and cfg.gp_replicate:
+                    self._replicate = True
                 self.region, self._failures = max(self.region / 2, cfg.gp_region_min), 0
 
-    def _global_step(self, memory: TrialMemory) -> tuple[np.ndarray, float, float]:
+    def _global_step(self, memory: TrialMemory):
         """Largest expected improvement under a GP over the policies' mean returns, near the incumbent.
 
-        Returns the theta, the GP's predicted mean return there and its expected
-        improvement over the best mean so far (return units).
+        Returns the theta (n,), the GP's predicted mean return there, its expected
+        improvement over the best mean so far (return units), and -- when a replication is
+        pending (``gp_replicate``) and the incumbent has only one batch -- the incumbent's
+        theta (n,) and its GP mean, else None.
         """
         cfg = self.config
         thetas, means, sems = self.policy_means(memory)
@@ -452,10 +476,15 @@ class TrustRegionISPSLearner(Learner):
         low, high = np.minimum(low, thetas.min(axis=0)), np.maximum(high, thetas.max(axis=0))
         rng = np.random.default_rng([self.seed, len(thetas)])
         gp = PolicyGP(low, high).fit(thetas, means, sems, rng)
-        incumbent = thetas[incumbent_index(gp.predict(thetas)[0], means, sems, cfg.tr_z)]
+        gp_means = gp.predict(thetas)[0]
+        b = incumbent_index(gp_means, means, sems, cfg.tr_z)
+        incumbent = thetas[b]
         half = 0.5 * self.region * (high - low)
         theta = gp.maximise_ei(rng, box=(np.maximum(low, incumbent - half), np.minimum(high, incumbent + half)))
-        return theta, float(gp.predict(theta)[0][0]), float(gp.sd * gp.expected_improvement(theta[None])[0])
+        rep = None
+        if self._replicate and int(np.sum(np.all(thetas == incumbent, axis=1))) == 1:
+            rep = (np.array(incumbent), float(gp_means[b]))
+        return theta, float(gp.predict(theta)[0][0]), float(gp.sd * gp.expected_improvement(theta[None])[0]), rep
 
 
 def incumbent_index(predicted: np.ndarray, means: np.ndarray, sems: np.ndarray, z: float) -> int:
