@@ -69,7 +69,7 @@ and changes three things:
    10 trials is an upward-biased pick, and on acrobot it is often a batch of 10 balanced
    trials (s.e. 0.1-1) among neighbours that fall in some of theirs, around which the
    smallest region would explore for the rest of the run.  A re-run neither grows nor
-   shrinks the region.  Every trial of such a step joins the
+   shrinks the region, nor counts towards ``explore_harm``.  Every trial of such a step joins the
    memory and the importance-sampled search like any other.  Once the run has *improved* -- its best
    policy's mean return beats its first policy's by ``tr_z`` standard errors -- a global
    step also needs an expected improvement of at least ``explore_ei`` (0.01) standard
