@@ -385,10 +385,11 @@ class TrustRegionISPSLearner(Learner):
                 _, means, sems = self.policy_means(memory)
                 b = int(np.argmax(means))
                 best, best_se = float(means[b]), float(sems[b])
-                self._last, self._last_global = None, (np.array(theta), best, best_se)
-                if rep is not None:  # re-run the incumbent: not a step of the region's search
-                    theta, predicted = rep
-                    self._last_global, self._replicate = None, False
+                if rep is None:
+                    self._last, self._last_global = None, (np.array(theta), best, best_se)
+                else:  # re-run the incumbent: not a step of the region's search
+                    (theta, predicted), self._replicate = rep, False
+                    self._last, self._last_global = None, None
                 d["gp_replicate"] = float(rep is not None)
                 d["gp_replicate_next"] = float(self._replicate)
                 e = est.evaluate(theta)
