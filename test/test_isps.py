@@ -229,7 +229,7 @@ def test_global_step_gate(monkeypatch, gate, improved, ei, global_step):
 def test_global_steps_stop_after_two_that_made_the_policy_worse_than_its_start(monkeypatch):
     start, unstable = THETA0, lqr_theta(-1.9, 0.5)  # |A + L| > 1: far worse than the start
     assert lqr_expected_return(unstable) < lqr_expected_return(start) - 10
-    cfg = make_config("isps", explore_below=1e9)  # the local step always stalls
+    cfg = make_config("isps", explore_below=1e9, explore_harm=2)  # the local step always stalls
     learner = TrustRegionISPSLearner(TB.policy, cfg, np.random.default_rng(0))
     monkeypatch.setattr(learner, "improved", lambda m: False)
     mem = _lqr_memory([start])

@@ -81,10 +81,12 @@ and changes three things:
    zero in floating point (the best mean lies more than about 38 posterior standard
    deviations above the GP's mean everywhere in the region: mountain car's batches of
    identical -200s around a rare success) means the GP has nothing to explore, and the
-   local step, whose importance weights do see the rare successes, is taken instead.  And
-   once ``explore_harm`` global steps have realised a mean below the first policy's by more
-   than ``tr_z`` standard errors, no more are taken: exploration must not make the robot
-   worse than where it started.
+   local step, whose importance weights do see the rare successes, is taken instead.
+   Optionally (``explore_harm``, off by default since session 8) no more global steps are
+   taken once that many have realised a mean below the first policy's by more than
+   ``tr_z`` standard errors.  Where it fired early it was from cartpole's failing starts,
+   whose batches have standard errors of 2-5: two exploratory batches 20 below a start
+   of -346 ended for good the exploration that finds the good region (docs/results.md).
 
 The final policy (:meth:`recommend`, what the run hands over) is never a global step: it
 is the local search's best lower bound.  The trust region's state is in every proposal's
@@ -142,8 +144,8 @@ class ISPSConfig(SearchConfig):
     #: improvement is above zero) or "always"
     explore_gate: str = "improved"
     #: stop taking global steps once this many of them realised a mean significantly (tr_z standard
-    #: errors) below the first policy's (0: never stop): exploration must not make the robot worse than its start
-    explore_harm: int = 2
+    #: errors) below the first policy's (0, the default: never stop; it kept cartpole's failing starts failing)
+    explore_harm: int = 0
     #: the global step's box: the testbed's pool box widened this many times (see isps_ros.surrogate.search_box)
     box_scale: float = 2.0
     #: once the run has improved (explore_gate), the global step's region grows only after a step whose mean beat
