@@ -294,35 +294,6 @@ def test_an_exhausted_region_re_runs_its_incumbent_once(monkeypatch):
     assert not fresh._replicate
 
 
-@pytest.mark.parametrize("restart, ei_reopened, global_step, region", [
-    (True, 1e3, 1.0, 0.1),    # nothing expected in the smallest region, much in the re-opened one: its GP step
-    (True, 0.0, 0.0, 0.1),    # nothing expected in either: the local step, the region stays open
-    (False, 1e3, 0.0, 0.025),  # gp_restart off: the local step, the region stays at its smallest
-])
-def test_a_rejected_step_in_the_smallest_region_re_opens_it(monkeypatch, restart, ei_reopened, global_step, region):
-    cfg = make_config("isps", explore_below=1e9, explore_ei=0.01, gp_region=0.1, gp_region_min=0.025,
-                      gp_restart=restart)  # the local step always stalls
-    learner = TrustRegionISPSLearner(TB.policy, cfg, np.random.default_rng(0))
-    learner.region, learner._failures = 0.025, 1
-    monkeypatch.setattr(learner, "improved", lambda m: True)  # the EI gate applies
-    regions = []
-
-    def step(memory):
-        regions.append(learner.region)
-        return np.array(THETA0, float) + 0.1, -1.0, (0.0 if learner.region <= 0.025 else ei_reopened), None
-
-    monkeypatch.setattr(learner, "_global_step", step)
-    p = learner.propose(_lqr_memory([THETA0]))
-    assert regions == ([0.025, 0.1] if restart else [0.025])
-    assert p.diagnostics["global_step"] == global_step
-    assert p.diagnostics["gp_restart"] == float(restart)
-    assert learner.region == pytest.approx(region) and p.diagnostics["gp_region"] == pytest.approx(region)
-    assert learner._failures == (0 if restart else 1)
-    fresh = make_learner("isps", TB.policy, np.random.default_rng(0))
-    fresh.restore(p.diagnostics)  # a resumed run continues in the re-opened region
-    assert fresh.region == pytest.approx(region)
-
-
 def _learner_with_prediction(predicted, divergence):
     learner = TrustRegionISPSLearner(TB.policy, make_config("isps"), np.random.default_rng(0))
     learner._last = (np.array(THETA0, float), predicted, divergence)

@@ -70,12 +70,7 @@ and changes three things:
    trials (s.e. 0.1-1) among neighbours that fall in some of theirs, around which the
    smallest region would explore for the rest of the run.  A re-run neither grows nor
    shrinks the region, nor counts towards ``explore_harm``.  Every trial of such a step joins the
-   memory and the importance-sampled search like any other.  Optionally (``gp_restart``, off:
-   measured and rejected in session 8, docs/results.md), where TuRBO would restart because
-   the gate below rejects the step of the smallest region (the GP expects next to nothing
-   near the incumbent: cartpole runs stalled on a plateau of about -180 with expected
-   improvements of 1e-30 return units), the region re-opens at its initial side and the
-   step is tried again there, every trial kept.  Once the run has *improved* -- its best
+   memory and the importance-sampled search like any other.  Once the run has *improved* -- its best
    policy's mean return beats its first policy's by ``tr_z`` standard errors -- a global
    step also needs an expected improvement of at least ``explore_ei`` (0.01) standard
    errors of U_hat; before that it needs only a positive one.  This is how the learner
@@ -167,9 +162,6 @@ class ISPSConfig(SearchConfig):
     #: step whose incumbent (the region's centre) has only one batch runs that policy again (noisy BO's
     #: replication: a lucky batch must be measured again before the search stays centred on it)
     gp_replicate: bool = True
-    #: when the explore_ei gate rejects a global step in the smallest region, re-open the region at gp_region
-    #: and try again there (TuRBO's restart, keeping every trial; off: measured and rejected)
-    gp_restart: bool = False
 
     #: step direction in the trust region: "natural" (F^-1 g, F the trajectory Fisher information at the
     #: ascent's start; first trial step on the KL boundary) or "gradient" (steepest ascent in parameter units)
@@ -391,13 +383,6 @@ class TrustRegionISPSLearner(Learner):
             improved = self.improved(memory)
             d.update({"gp_predicted": predicted, "gp_ei": ei, "improved": float(improved)})
             gated = self.gated(improved)
-            restart = (self.config.gp_restart and gated and ei < self.config.explore_ei * se0
-                       and self.region <= self.config.gp_region_min and rep is None)
-            if restart:  # nothing expected in the smallest region: re-open it and look again
-                self.region, self._failures = float(self.config.gp_region), 0
-                theta, predicted, ei, rep = self._global_step(memory)
-                d.update({"gp_predicted": predicted, "gp_ei": ei, "gp_region": self.region, "gp_failures": 0.0})
-            d["gp_restart"] = float(restart)
             if (not gated and ei > 0) or (gated and ei >= self.config.explore_ei * se0):
                 _, means, sems = self.policy_means(memory)
                 b = int(np.argmax(means))
