@@ -84,9 +84,10 @@ and changes three things:
    local step, whose importance weights do see the rare successes, is taken instead.
    Optionally (``explore_harm``, off by default since session 8) no more global steps are
    taken once that many have realised a mean below the first policy's by more than
-   ``tr_z`` standard errors.  Where it fired early it was from cartpole's failing starts,
-   whose batches have standard errors of 2-5: two exploratory batches 20 below a start
-   of -346 ended for good the exploration that finds the good region (docs/results.md).
+   ``tr_z`` standard errors.  On cartpole, whose starts' batches have standard errors of
+   2-9, small deficits count as significant: two exploratory batches 17 and 20 below a
+   failing start of -346.6 ended for good the exploration that finds the good region
+   (docs/results.md).
 
 The final policy (:meth:`recommend`, what the run hands over) is never a global step: it
 is the local search's best lower bound.  The trust region's state is in every proposal's
@@ -144,7 +145,7 @@ class ISPSConfig(SearchConfig):
     #: improvement is above zero) or "always"
     explore_gate: str = "improved"
     #: stop taking global steps once this many of them realised a mean significantly (tr_z standard
-    #: errors) below the first policy's (0, the default: never stop; it kept cartpole's failing starts failing)
+    #: errors) below the first policy's (0, the default: never stop; it kept failing cartpole starts failing)
     explore_harm: int = 0
     #: the global step's box: the testbed's pool box widened this many times (see isps_ros.surrogate.search_box)
     box_scale: float = 2.0
