@@ -226,10 +226,12 @@ def test_global_step_gate(monkeypatch, gate, improved, ei, global_step):
     assert p.diagnostics["improved"] == float(improved)
 
 
-def test_global_steps_stop_after_two_that_made_the_policy_worse_than_its_start(monkeypatch):
+@pytest.mark.parametrize("explore_harm", [2, None])  # None: the default, no stop (since session 8)
+def test_global_steps_stop_after_two_that_made_the_policy_worse_than_its_start(monkeypatch, explore_harm):
     start, unstable = THETA0, lqr_theta(-1.9, 0.5)  # |A + L| > 1: far worse than the start
     assert lqr_expected_return(unstable) < lqr_expected_return(start) - 10
-    cfg = make_config("isps", explore_below=1e9, explore_harm=2)  # the local step always stalls
+    extra = {} if explore_harm is None else {"explore_harm": explore_harm}
+    cfg = make_config("isps", explore_below=1e9, **extra)  # the local step always stalls
     learner = TrustRegionISPSLearner(TB.policy, cfg, np.random.default_rng(0))
     monkeypatch.setattr(learner, "improved", lambda m: False)
     mem = _lqr_memory([start])
@@ -237,9 +239,9 @@ def test_global_steps_stop_after_two_that_made_the_policy_worse_than_its_start(m
         learner._last_global = (np.array(unstable, float), float(np.mean(mem.returns())), 0.0)
         mem = _lqr_memory([start] + [unstable] * (k + 1))
         p = learner.propose(mem)
-        assert learner.harm == k + 1
+        assert learner.harm == k + 1  # counted either way
         assert p.diagnostics["gp_harm"] == k + 1
-        assert p.diagnostics["global_step"] == (1.0 if k == 0 else 0.0)
+        assert p.diagnostics["global_step"] == (1.0 if k == 0 or explore_harm is None else 0.0)
     fresh = make_learner("isps", TB.policy, np.random.default_rng(0))
     fresh.restore({"gp_harm": 2.0, "gp_region": 0.1})
     assert fresh.harm == 2
