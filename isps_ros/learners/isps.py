@@ -103,7 +103,6 @@ from dataclasses import dataclass
 
 import numpy as np
 from scipy import linalg
-from scipy.special import logsumexp
 
 from isps_ros.estimators import Estimate, ReturnEstimator, log_ess
 from isps_ros.learners.base import Learner, Proposal
@@ -126,10 +125,6 @@ class ISPSConfig(SearchConfig):
     #: which standard error se(theta) is: "trajectory" (from the whole-trajectory weights and their ESS) or
     #: "per_decision" (that of the per-decision estimate: prefix weights and the per-decision ESS; Estimate.se)
     se_form: str = "trajectory"
-    #: a step may keep no less than this fraction of the start's importance-weight mass: mean w(theta) >= mass_floor
-    #: * mean w(start) (mean w estimates 1; its shortfall is the part of pi_theta's trajectories the memory misses;
-    #: session 9's sweep: worse on acrobot, docs/results.md; 0: off)
-    mass_floor: float = 0.0
     #: initial trust-region radius: trajectory KL divergence from the ascent's start, in nats
     tr_radius: float = 1.0
     #: smallest trust-region radius (nats)
@@ -140,10 +135,6 @@ class ISPSConfig(SearchConfig):
     tr_factor: float = 2.0
     #: shrink when the realised mean is this many standard errors below the prediction
     tr_z: float = 2.0
-    #: also test the local steps' calibration pooled since the radius last changed: shrink when their summed
-    #: shortfall (realised - predicted) is tr_z standard errors below zero, grow only when it is not below -1
-    #: (session 9's sweep: worse on cartpole and acrobot, docs/results.md; off)
-    tr_pool: bool = False
     #: take a global step (GP expected improvement) when the local step's LCB gain is below this many standard errors
     explore_below: float = 1.0
     #: ... and, once the run has improved on its first policy (explore_gate), only when the GP's expected
@@ -172,11 +163,6 @@ class ISPSConfig(SearchConfig):
     #: step whose incumbent (the region's centre) has only one batch runs that policy again (noisy BO's
     #: replication: a lucky batch must be measured again before the search stays centred on it)
     gp_replicate: bool = True
-    #: the value the GP step's expected improvement is measured from: "observed" (the best mean return of a
-    #: past policy) or "posterior" (the GP's posterior mean at the incumbent, capped like incumbent_index:
-    #: the plug-in incumbent of noisy EI, which a lucky batch cannot lift; session 9's sweep: worse on cartpole
-    #: and LQR, docs/results.md)
-    ei_incumbent: str = "observed"
 
     #: step direction in the trust region: "natural" (F^-1 g, F the trajectory Fisher information at the
     #: ascent's start; first trial step on the KL boundary) or "gradient" (steepest ascent in parameter units)
@@ -192,10 +178,6 @@ class ISPSConfig(SearchConfig):
             raise ValueError(f"se_form must be one of {ReturnEstimator.SE_FORMS}, got {self.se_form!r}")
         if self.se_form == "per_decision" and self.estimate != "per_decision":
             raise ValueError("se_form 'per_decision' needs estimate 'per_decision'")
-        if self.ei_incumbent not in ("observed", "posterior"):
-            raise ValueError(f"ei_incumbent must be 'observed' or 'posterior', got {self.ei_incumbent!r}")
-        if not 0 <= self.mass_floor <= 1:
-            raise ValueError(f"mass_floor must be in [0, 1], got {self.mass_floor!r}")
         if self.tr_metric not in ("natural", "gradient"):
             raise ValueError(f"tr_metric must be 'natural' or 'gradient', got {self.tr_metric!r}")
         if not self.tr_boundary > 0:
@@ -234,7 +216,6 @@ class PessimisticSearch(ESSSearch):
         #: the trust-region radius in nats (set by the learner before each search)
         self.radius = float(config.tr_radius)
         self._centre: tuple[np.ndarray, np.ndarray] | None = None  # (trial rows, their log w at the start)
-        self._log_mass0 = 0.0  # log mean w at the ascent's start
         self._fisher = None  # g -> F^-1 g at the current ascent's start
         self._last_divergence = 0.0
 
@@ -257,10 +238,7 @@ class PessimisticSearch(ESSSearch):
         est.ess_checks += 1
         d, log_w = self.divergence(est, theta)
         self._last_divergence = d
-        if d > self.radius or float(np.exp(log_ess(log_w))) < thr:
-            return False
-        floor = self.config.mass_floor
-        return floor <= 0 or float(logsumexp(log_w)) - self._log_mass0 >= np.log(floor)
+        return d <= self.radius and float(np.exp(log_ess(log_w))) >= thr
 
     def stop_after_step(self) -> bool:
         """Stop the ascent when its accepted step reached ``tr_boundary`` of the radius."""
@@ -283,9 +261,7 @@ class PessimisticSearch(ESSSearch):
         rows = np.flatnonzero(np.isin(memory.arrays().policy_index, j))
         if rows.size == 0:  # not a past policy: its neighbourhood is measured on every trial
             rows = np.arange(memory.n_trials)
-        log_w = est.log_weights(theta)
-        self._centre = (rows, log_w[rows])
-        self._log_mass0 = float(logsumexp(log_w))
+        self._centre = (rows, est.log_weights(theta)[rows])
         self._fisher = None
         if self.config.tr_metric == "natural":
             try:
@@ -332,9 +308,6 @@ class TrustRegionISPSLearner(Learner):
         self._last: tuple[np.ndarray, float, float] | None = None
         #: the last calibration: (realised mean, z score) or None
         self.last_calibration: tuple[float, float] | None = None
-        #: the local steps' summed (realised - predicted) and summed squared standard errors since the radius
-        #: last changed (tr_pool)
-        self.evidence = (0.0, 0.0)
         self.last_result = None
 
     # ------------------------------------------------------------------ trust region
@@ -352,22 +325,12 @@ class TrustRegionISPSLearner(Learner):
         realised = float(np.mean(R))
         se = float(np.std(R, ddof=1) / np.sqrt(R.size)) if R.size > 1 else 0.0
         cfg = self.config
-        tiny = 1e-12 * max(1.0, abs(predicted))
-        z = (realised - predicted) / max(se, tiny)
+        z = (realised - predicted) / max(se, 1e-12 * max(1.0, abs(predicted)))
         self.last_calibration = (realised, float(z))
-        if cfg.tr_pool:  # the evidence of every local step since the radius last changed
-            total, var = self.evidence[0] + (realised - predicted), self.evidence[1] + se * se
-            self.evidence = (total, var)
-            z_pool = total / max(np.sqrt(var), tiny)
-        else:
-            z_pool = z
-        radius = self.radius
-        if z < -cfg.tr_z or z_pool < -cfg.tr_z:  # significantly worse than predicted: the model was trusted too far
+        if z < -cfg.tr_z:  # significantly worse than predicted: the model was trusted too far
             self.radius = max(self.radius / cfg.tr_factor, cfg.tr_min_radius)
-        elif z > -1.0 and z_pool > -1.0 and divergence >= cfg.tr_boundary * self.radius:  # kept, at the boundary
+        elif z > -1.0 and divergence >= cfg.tr_boundary * self.radius:  # as good as predicted, at the boundary
             self.radius = min(self.radius * cfg.tr_factor, cfg.tr_max_radius)
-        if self.radius != radius or not cfg.tr_pool:
-            self.evidence = (0.0, 0.0)
 
     def restore(self, values: dict) -> None:
         """Take back the trust-region state from the last recorded progress values (resume)."""
@@ -378,9 +341,6 @@ class TrustRegionISPSLearner(Learner):
         if isinstance(g, (int, float)) and np.isfinite(g) and g > 0:
             self.region = float(g)
             self._failures = int(values.get("gp_failures", 0) or 0)
-        ev = (values.get("tr_evidence"), values.get("tr_evidence_var"))
-        if all(isinstance(v, (int, float)) and np.isfinite(v) for v in ev) and ev[1] >= 0:
-            self.evidence = (float(ev[0]), float(ev[1]))  # older bags: none
         h = values.get("gp_harm")
         if isinstance(h, (int, float)) and np.isfinite(h) and h >= 0:
             self.harm = int(h)
@@ -415,7 +375,6 @@ class TrustRegionISPSLearner(Learner):
         gain = float(result.objective - result.start_u_hat)
         d = result.diagnostics()
         d.update({"lcb": float(result.objective), "lcb_gain": gain, "start_se": se0, "tr_radius": self.radius,
-                  "tr_evidence": self.evidence[0], "tr_evidence_var": self.evidence[1],
                   "gp_region": self.region, "gp_failures": float(self._failures), "gp_harm": float(self.harm)})
         if self.last_calibration is not None:
             d["realised_last"], d["tr_z"] = self.last_calibration
@@ -524,8 +483,6 @@ class TrustRegionISPSLearner(Learner):
         gp_means = gp.predict(thetas)[0]
         b = incumbent_index(gp_means, means, sems, cfg.tr_z)
         incumbent = thetas[b]
-        if cfg.ei_incumbent == "posterior":
-            gp.best = float((min(gp_means[b], means[b] + cfg.tr_z * sems[b]) - gp.mu) / gp.sd)
         half = 0.5 * self.region * (high - low)
         theta = gp.maximise_ei(rng, box=(np.maximum(low, incumbent - half), np.minimum(high, incumbent + half)))
         rep = None
