@@ -1,0 +1,66 @@
+"""Where the optimism of ``isps`` comes from: GP steps against local steps, and lucky tight batches (docs/results.md).
+
+Reads the ``<testbed>__isps__p<K>__s<seed>.csv`` runs of ``--out`` (``isps reproduce``) and
+prints, per testbed, the mean of predicted - realised (a proposal's ``predicted`` minus the
+mean return of its batch, iterations 2-50) over the GP steps (a proposal whose prediction is
+not its own U_hat) and over the local steps, with their counts.  For the local steps it also
+splits off those whose prediction lies within ``--within`` return units of (or above) the
+best earlier batch whose standard error was below ``--tight-se``: a batch whose trials all
+agreed, such as 10 balanced acrobot trials from a policy that falls in most of its others,
+which the local search then starts from and extrapolates.
+
+    python bench/isps_optimism.py --out runs/reproduce --testbed acrobot
+"""
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+import numpy as np
+
+from isps_ros import experiment as ex
+
+
+def run_steps(path: Path, tight_se: float, within: float) -> list[tuple[bool, float, float, bool]]:
+    """(GP step?, predicted, realised, prediction near the best earlier tight batch?) per proposal of one run."""
+    rows = ex.read_run(path)[0]
+    means = np.array([float(r["mean_return"]) for r in rows])
+    ses = np.array([float(r["return_se"]) for r in rows])
+    out = []
+    for k in range(1, len(rows)):
+        predicted, u_hat = float(rows[k]["predicted"]), float(rows[k]["u_hat"])
+        gp = not np.isclose(predicted, u_hat)
+        tight = means[:k][ses[:k] < tight_se]
+        near = bool(tight.size) and predicted >= float(tight.max()) - within
+        out.append((gp, predicted, float(means[k]), near))
+    return out
+
+
+def main(argv=None) -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--out", default="runs/reproduce", help="directory of isps run CSVs")
+    ap.add_argument("--testbed", nargs="+", default=["lqr", "cartpole", "mountain_car", "acrobot"])
+    ap.add_argument("--tight-se", type=float, default=5.0, help="a batch is tight when its s.e. is below this")
+    ap.add_argument("--within", type=float, default=30.0, help="return units below the tight batch still counted")
+    a = ap.parse_args(argv)
+    for testbed in a.testbed:
+        paths = sorted(Path(a.out).glob(f"{testbed}__isps__p*__s*.csv"))
+        if not paths:
+            continue
+        s = [x for p in paths for x in run_steps(p, a.tight_se, a.within)]
+        gp = np.array([x[0] for x in s])
+        opt = np.array([x[1] - x[2] for x in s])
+        near = np.array([x[3] for x in s]) & ~gp
+        far = ~gp & ~near
+        print(f"{testbed}: {len(paths)} runs, optimism {opt.mean():.4g} per proposal; "
+              f"GP steps {opt[gp].mean() if gp.any() else float('nan'):.4g} ({gp.sum()}), "
+              f"local steps {opt[~gp].mean() if (~gp).any() else float('nan'):.4g} ({(~gp).sum()}): "
+              f"predicting within {a.within:g} of an earlier batch of s.e. < {a.tight_se:g} "
+              f"{opt[near].mean() if near.any() else float('nan'):.4g} ({near.sum()}), "
+              f"the others {opt[far].mean() if far.any() else float('nan'):.4g} ({far.sum()}); "
+              f"local steps predicted {np.mean([x[1] for x, g in zip(s, gp) if not g]):.4g}, "
+              f"realised {np.mean([x[2] for x, g in zip(s, gp) if not g]):.4g}")
+
+
+if __name__ == "__main__":
+    main()
