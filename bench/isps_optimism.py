@@ -6,8 +6,8 @@ mean return of its batch, iterations 2-50) over the GP steps (a proposal whose p
 not its own U_hat) and over the local steps, with their counts.  For the local steps it also
 splits off those whose prediction lies within ``--within`` return units of (or above) the
 best earlier batch whose standard error was below ``--tight-se``: a batch whose trials all
-agreed, such as 10 balanced acrobot trials from a policy that falls in most of its others,
-which the local search then starts from and extrapolates.
+agreed, such as 10 balanced acrobot trials from a policy that falls in many of its others:
+a prediction near such a batch repeats the value the batch gave its own policy.
 
     python bench/isps_optimism.py --out runs/reproduce --testbed acrobot
 """

@@ -61,7 +61,7 @@ def trace(testbed: str, policy: int, seed: int, iterations: int, overrides: dict
             row += replay_estimates(pol, testbed, before, np.asarray(rep.thetas[0], float))
         rows.append(row)
         chose = rep.next_diagnostics
-        before = before + list(rep.trials)
+        before.extend(rep.trials)
     return rows
 
 
