@@ -223,9 +223,6 @@ class EstimatorConfig:
     baseline_folds: int = 1
     #: discount gamma applied to the stored rewards (the testbeds use 1)
     gamma: float = 1.0
-    #: the standard error's per-trial noise: each policy's within variance shrunk towards the median of the
-    #: policies' within variances with this many prior degrees of freedom (0: off; session 9's sweep, rejected)
-    noise_prior_df: float = 0.0
 
     def __post_init__(self):
         if self.weighting not in ("wis", "is"):
@@ -240,8 +237,6 @@ class EstimatorConfig:
             raise ValueError(f"baseline_shrinkage must be >= 0, got {self.baseline_shrinkage!r}")
         if int(self.baseline_folds) != self.baseline_folds or self.baseline_folds < 1:
             raise ValueError(f"baseline_folds must be an integer >= 1, got {self.baseline_folds!r}")
-        if not self.noise_prior_df >= 0:
-            raise ValueError(f"noise_prior_df must be >= 0, got {self.noise_prior_df!r}")
         if not 0.0 < self.gamma <= 1.0:
             raise ValueError(f"gamma must be in (0, 1], got {self.gamma!r}")
 
@@ -291,7 +286,7 @@ class ReturnEstimator:
         rewards = arr.rewards * disc
         # reward at step t >= T (after the last possible action) is weighted by the full ratio
         self._returns = rewards.sum(axis=1)
-        self._within_sq = _within_policy_squared_deviations(self._returns, arr.policy_index, self.config.noise_prior_df)
+        self._within_sq = _within_policy_squared_deviations(self._returns, arr.policy_index)
         self._noise_basis = None  # per-decision ESS's noise covariance, derived on first use
         step_of_reward = np.minimum(np.arange(L), T - 1)
         # per-decision: sum rewards into their prefix step (rewards past T fold into step T-1)
@@ -618,23 +613,13 @@ def _prefix_sum(a: np.ndarray, axis: int, out: np.ndarray | None = None) -> np.n
     return out
 
 
-def _within_policy_squared_deviations(R: np.ndarray, policy_index: np.ndarray, prior_df: float = 0.0) -> np.ndarray:
-    """d_i^2 = n_j / (n_j - 1) (R_i - R_bar_j)^2 for trial i of policy j; 0 for single-trial policies.
-
-    With ``prior_df`` d0 > 0: (1 - a_j) d_i^2 + a_j s0^2, a_j = d0 / (n_j - 1 + d0), s0^2 the median
-    of the within variances of the policies with more than one trial.
-    """
+def _within_policy_squared_deviations(R: np.ndarray, policy_index: np.ndarray) -> np.ndarray:
+    """d_i^2 = n_j / (n_j - 1) (R_i - R_bar_j)^2 for trial i of policy j; 0 for single-trial policies."""
     J = int(policy_index.max()) + 1
     n = np.bincount(policy_index, minlength=J).astype(float)
     mean = np.bincount(policy_index, weights=R, minlength=J) / np.maximum(n, 1.0)
     correction = np.where(n > 1, n / np.maximum(n - 1.0, 1.0), 0.0)
-    d2 = correction[policy_index] * (R - mean[policy_index]) ** 2
-    if prior_df <= 0 or not np.any(n > 1):
-        return d2
-    var = np.bincount(policy_index, weights=d2, minlength=J) / np.maximum(n, 1.0)
-    s0 = float(np.median(var[n > 1]))
-    alpha = prior_df / (np.maximum(n - 1.0, 0.0) + prior_df)
-    return (1 - alpha[policy_index]) * d2 + alpha[policy_index] * s0
+    return correction[policy_index] * (R - mean[policy_index]) ** 2
 
 
 def _frozen(a: np.ndarray) -> np.ndarray:
