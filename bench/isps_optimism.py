@@ -14,11 +14,15 @@ a prediction near such a batch repeats the value the batch gave its own policy.
 from __future__ import annotations
 
 import argparse
+import sys
 from pathlib import Path
 
 import numpy as np
 
 from isps_ros import experiment as ex
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from isps_paired import gp_steps  # noqa: E402
 
 
 def run_steps(path: Path, tight_se: float, within: float) -> list[tuple[bool, float, float, bool]]:
@@ -27,12 +31,11 @@ def run_steps(path: Path, tight_se: float, within: float) -> list[tuple[bool, fl
     means = np.array([float(r["mean_return"]) for r in rows])
     ses = np.array([float(r["return_se"]) for r in rows])
     out = []
-    for k in range(1, len(rows)):
-        predicted, u_hat = float(rows[k]["predicted"]), float(rows[k]["u_hat"])
-        gp = not np.isclose(predicted, u_hat)
+    for k, gp in enumerate(gp_steps(rows), start=1):
+        predicted = float(rows[k]["predicted"])
         tight = means[:k][ses[:k] < tight_se]
         near = bool(tight.size) and predicted >= float(tight.max()) - within
-        out.append((gp, predicted, float(means[k]), near))
+        out.append((bool(gp), predicted, float(means[k]), near))
     return out
 
 
