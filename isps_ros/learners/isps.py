@@ -163,10 +163,6 @@ class ISPSConfig(SearchConfig):
     #: step whose incumbent (the region's centre) has only one batch runs that policy again (noisy BO's
     #: replication: a lucky batch must be measured again before the search stays centred on it)
     gp_replicate: bool = True
-    #: veto a global step that the memory already judges: when the importance-sampled estimate at the GP's
-    #: candidate is valid (ESS >= ess_threshold) and its upper bound U_hat + gp_veto_z * se is below the local
-    #: step's U_hat, the local step is taken instead (0: no veto)
-    gp_veto_z: float = 0.0
 
     #: step direction in the trust region: "natural" (F^-1 g, F the trajectory Fisher information at the
     #: ascent's start; first trial step on the KL boundary) or "gradient" (steepest ascent in parameter units)
@@ -388,13 +384,7 @@ class TrustRegionISPSLearner(Learner):
             improved = self.improved(memory)
             d.update({"gp_predicted": predicted, "gp_ei": ei, "improved": float(improved)})
             gated = self.gated(improved)
-            veto = False
-            if rep is None and self.config.gp_veto_z > 0:
-                e = est.evaluate(theta)
-                veto = bool(e.ess[0] >= self.config.ess_threshold
-                            and e.u_hat[0] + self.config.gp_veto_z * e.se[0] < result.u_hat)
-                d["gp_veto"] = float(veto)
-            if not veto and ((not gated and ei > 0) or (gated and ei >= self.config.explore_ei * se0)):
+            if (not gated and ei > 0) or (gated and ei >= self.config.explore_ei * se0):
                 _, means, sems = self.policy_means(memory)
                 b = int(np.argmax(means))
                 best, best_se = float(means[b]), float(sems[b])
