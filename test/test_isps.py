@@ -146,6 +146,11 @@ def test_se_form_is_validated():
     with pytest.raises(ValueError, match="needs estimate 'per_decision'"):
         make_config("isps", se_form="per_decision", estimate="trajectory")
     assert make_config("isps", se_form="per_decision").se_form == "per_decision"
+    with pytest.raises(ValueError, match="se_form_improved"):
+        make_config("isps", se_form_improved="bootstrap")
+    with pytest.raises(ValueError, match="se_form_improved 'per_decision' needs estimate 'per_decision'"):
+        make_config("isps", estimate="trajectory")  # the default se_form_improved is per_decision
+    assert make_config("isps", estimate="trajectory", se_form_improved="trajectory").estimate == "trajectory"
 
 
 # -- the trust region ----------------------------------------------------------------------------
@@ -206,6 +211,27 @@ def test_improved_compares_the_best_policy_with_the_first_by_standard_errors():
     assert learner.improved(_lqr_memory([start, better]))
     assert not learner.improved(_lqr_memory([start, start + 1e-9]))
     assert not learner.improved(_lqr_memory([better, start]))  # the first policy is the best
+
+
+@pytest.mark.parametrize("improved", [False, True])
+def test_the_standard_error_is_the_per_decision_one_once_the_run_has_improved(improved):
+    # before: the trajectory standard error (a failing start's stalled steps explore); after: the tighter
+    # per-decision one (the local step keeps refining); both the objective's and the exploration test's
+    start, better = THETA0, lqr_theta(-0.5, 0.3)
+    mem = _lqr_memory([start, better] if improved else [start, lqr_theta(-0.1, 0.9)])  # (a worse second policy)
+    learner = TrustRegionISPSLearner(TB.policy, make_config("isps"), np.random.default_rng(0))
+    assert learner.improved(mem) == improved
+    p = learner.propose(mem)
+    form = "per_decision" if improved else "trajectory"
+    assert p.diagnostics["se_per_decision"] == float(improved)
+    start_theta = learner.last_result.path[0]
+    cfg = make_config("isps").estimator_config()
+    se = {f: ReturnEstimator(TB.policy, mem, cfg, se_form=f).evaluate(start_theta, baseline=False).se[0]
+          for f in ReturnEstimator.SE_FORMS}
+    assert abs(se["per_decision"] - se["trajectory"]) > 0.03 * se["trajectory"]  # the test can tell them apart
+    assert p.diagnostics["start_se"] == pytest.approx(se[form], rel=1e-12)
+    assert learner.recommend(mem).diagnostics["lcb"] == pytest.approx(
+        learner.last_result.objective, rel=1e-12)  # the final policy is searched with the same standard error
 
 
 @pytest.mark.parametrize("gate, improved, ei, global_step", [
@@ -381,19 +407,21 @@ def test_isps_does_not_end_below_its_start_on_cartpole(p):
     assert np.mean([r.mean_return for r in last]) > first.mean_return - 2 * se
 
 
-def test_isps_does_not_return_to_an_unstable_lqr_gain_once_it_has_improved():
+@pytest.mark.parametrize("se_form_improved", ["trajectory", "per_decision"])
+def test_isps_does_not_return_to_an_unstable_lqr_gain_once_it_has_improved(se_form_improved):
     # the grid's run from pool policy 8 with learner seed 5 (docs/results.md, out of sample):
     # before the incumbent's cap its GP steps went back to the unstable gain of iteration 11
-    # (|A + L| > 1) at iterations 39, 41 and 43
+    # (|A + L| > 1) at iterations 39, 41 and 43.  With the trajectory standard error throughout
+    # (session 9's isps) the run still meets that gain at iteration 11; with the default it meets none
     from isps_ros.experiment import run_metadata
     from isps_ros.testbeds.lqr import A_DYN, lqr_gain
 
     meta = run_metadata("lqr", "isps", 8, 5, 50, 10)
     reports = run_in_process("lqr", "isps", theta0=meta["theta0"], iterations=50, trials_per_iteration=10, seed=5,
-                             sim_seed=meta["sim_seed"], per_trial=False)
-    gains = np.array([lqr_gain(r.theta[0]) for r in reports])
-    assert np.any(np.abs(A_DYN + gains[:15]) > 1)  # the early, broad exploration does meet one
-    assert np.all(np.abs(A_DYN + gains[20:]) < 1)
+                             sim_seed=meta["sim_seed"], per_trial=False,
+                             config=make_config("isps", trials_per_iteration=10, se_form_improved=se_form_improved))
+    unstable = np.abs(A_DYN + np.array([lqr_gain(r.theta[0]) for r in reports])) > 1
+    assert np.flatnonzero(unstable).tolist() == ([10] if se_form_improved == "trajectory" else [])
 
 def test_isps_takes_its_trust_region_back_on_resume():
     sessions = []

@@ -22,9 +22,13 @@ and changes three things:
    the ESS, i.e. the Renyi-2 divergence between pi_theta and the mixture of past policies
    (ESS ~= N / exp(D_2)): the POIS bound (Metelli et al. 2018) with the return's noise in
    place of its range.  LCB moves with the rewards as U does (shift- and scale-equivariant).
-   ``se_form`` "per_decision" takes the standard error of the per-decision estimate instead
-   (prefix weights, per-decision ESS; :attr:`~isps_ros.estimators.Estimate.se`): nearer LQR's
-   optimum, and fewer GP steps, which costs cartpole (docs/results.md): not the default.
+   Once the run has *improved* on its first policy (3. below), ``se`` is the standard
+   error of the per-decision estimate instead (``se_form_improved`` "per_decision"; prefix
+   weights and the per-decision ESS, :attr:`~isps_ros.estimators.Estimate.se`): tighter,
+   so the local step keeps refining near an optimum where the trajectory standard error
+   would stall it (LQR).  Before that it is the trajectory one (``se_form``): the larger
+   standard error of a failing start is what sends its stalled local steps to the GP step
+   that finds the good region (cartpole; docs/results.md, session 10).
 
 2. **A trust region that calibrates itself** (:class:`PessimisticSearch`).  Each ascent
    may move at most ``radius`` nats of trajectory KL divergence from its start, estimated
@@ -122,9 +126,12 @@ class ISPSConfig(SearchConfig):
     max_backtracks: int = 5
     #: pessimism: the objective is U_hat - lcb_lambda * se(theta) (Estimate.se, a standard error of U_hat)
     lcb_lambda: float = 1.0
-    #: which standard error se(theta) is: "trajectory" (from the whole-trajectory weights and their ESS) or
-    #: "per_decision" (that of the per-decision estimate: prefix weights and the per-decision ESS; Estimate.se)
+    #: which standard error se(theta) is until the run has improved on its first policy (see improved):
+    #: "trajectory" (from the whole-trajectory weights and their ESS) or "per_decision" (that of the
+    #: per-decision estimate: prefix weights and the per-decision ESS; Estimate.se)
     se_form: str = "trajectory"
+    #: ... and once it has improved
+    se_form_improved: str = "per_decision"
     #: initial trust-region radius: trajectory KL divergence from the ascent's start, in nats
     tr_radius: float = 1.0
     #: smallest trust-region radius (nats)
@@ -174,10 +181,12 @@ class ISPSConfig(SearchConfig):
         super().__post_init__()
         if self.explore_gate not in ("improved", "always"):
             raise ValueError(f"explore_gate must be 'improved' or 'always', got {self.explore_gate!r}")
-        if self.se_form not in ReturnEstimator.SE_FORMS:
-            raise ValueError(f"se_form must be one of {ReturnEstimator.SE_FORMS}, got {self.se_form!r}")
-        if self.se_form == "per_decision" and self.estimate != "per_decision":
-            raise ValueError("se_form 'per_decision' needs estimate 'per_decision'")
+        for name in ("se_form", "se_form_improved"):
+            form = getattr(self, name)
+            if form not in ReturnEstimator.SE_FORMS:
+                raise ValueError(f"{name} must be one of {ReturnEstimator.SE_FORMS}, got {form!r}")
+            if form == "per_decision" and self.estimate != "per_decision":
+                raise ValueError(f"{name} 'per_decision' needs estimate 'per_decision'")
         if self.tr_metric not in ("natural", "gradient"):
             raise ValueError(f"tr_metric must be 'natural' or 'gradient', got {self.tr_metric!r}")
         if not self.tr_boundary > 0:
@@ -218,10 +227,12 @@ class PessimisticSearch(ESSSearch):
         self._centre: tuple[np.ndarray, np.ndarray] | None = None  # (trial rows, their log w at the start)
         self._fisher = None  # g -> F^-1 g at the current ascent's start
         self._last_divergence = 0.0
+        #: the standard error the search uses (the learner sets se_form or se_form_improved before each search)
+        self.se_form = config.se_form
 
     def estimator(self, memory: TrialMemory) -> ReturnEstimator:
         est = super().estimator(memory)
-        est.se_form = self.config.se_form
+        est.se_form = self.se_form
         return est
 
     def objective(self, e: Estimate) -> np.ndarray:
@@ -368,13 +379,14 @@ class TrustRegionISPSLearner(Learner):
         improved: any positive improvement): then the GP step."""
         self._calibrate(memory)
         self._calibrate_region(memory)
-        self.search.radius = self.radius
+        self._prepare_search(memory)
         result = self.last_result = self.search.search(memory)
         est = self.search._estimator
         se0 = float(est.evaluate(result.path[0], baseline=False).se[0])  # se needs no baseline
         gain = float(result.objective - result.start_u_hat)
         d = result.diagnostics()
         d.update({"lcb": float(result.objective), "lcb_gain": gain, "start_se": se0, "tr_radius": self.radius,
+                  "se_per_decision": float(self.search.se_form == "per_decision"),
                   "gp_region": self.region, "gp_failures": float(self._failures), "gp_harm": float(self.harm)})
         if self.last_calibration is not None:
             d["realised_last"], d["tr_z"] = self.last_calibration
@@ -408,12 +420,18 @@ class TrustRegionISPSLearner(Learner):
 
     def recommend(self, memory: TrialMemory) -> Proposal:
         """The final policy: the local search's answer (the best lower bound), never an exploratory step."""
-        self.search.radius = self.radius
+        self._prepare_search(memory)
         result = self.search.search(memory)
         d = result.diagnostics()
         d.update({"lcb": float(result.objective), "tr_radius": self.radius, "global_step": 0.0,
                   "predicted": float(result.u_hat)})
         return Proposal(result.theta, self.config.trials_per_iteration, d)
+
+    def _prepare_search(self, memory: TrialMemory) -> None:
+        """Hand the search the trust region's radius and the standard error for the run's state (se_form*)."""
+        self.search.radius = self.radius
+        cfg = self.config
+        self.search.se_form = cfg.se_form_improved if self.improved(memory) else cfg.se_form
 
     def improved(self, memory: TrialMemory) -> bool:
         """Is the best past policy's mean return above the first policy's by more than ``tr_z`` standard errors?"""
