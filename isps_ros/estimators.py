@@ -30,6 +30,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
+from scipy import linalg
 from scipy.special import logsumexp
 
 from isps_ros.baselines import baselined_mean
@@ -503,7 +504,12 @@ class ReturnEstimator:
             means /= np.maximum(n, 1.0)[:, None]
             scale = np.sqrt(np.where(n > 1, n / np.maximum(n - 1.0, 1.0), 0.0))[idx]
             D = (h - means[idx]) * scale[:, None]
-            _, S, Vt = np.linalg.svd(D, full_matrices=False)
+            try:
+                _, S, Vt = np.linalg.svd(D, full_matrices=False)
+            except np.linalg.LinAlgError:
+                # LAPACK's divide-and-conquer SVD (gesdd) fails to converge on some finite matrices, e.g. the
+                # 0/1 step rewards of 210 InvertedPendulum-v5 trials; the QR-iteration one (gesvd) does not
+                _, S, Vt = linalg.svd(D, full_matrices=False, lapack_driver="gesvd")
             energy = S**2
             if energy.size == 0 or energy.sum() <= 0.0:
                 self._noise_basis = (np.zeros((0, h.shape[1])), 0.0)

@@ -138,6 +138,21 @@ def test_per_decision_standard_error_is_tighter_than_the_trajectory_one_and_stil
     assert np.std(us) < np.mean(se_pd) < 0.9 * np.mean(se_traj)
 
 
+def test_per_decision_standard_error_survives_a_failing_divide_and_conquer_svd(monkeypatch):
+    # LAPACK's gesdd does not converge on some finite matrices (the step rewards of 210 InvertedPendulum-v5
+    # trials, bench/gym_learning.py); the noise basis then comes from gesvd, with the same standard error
+    mem = _lqr_memory([THETA0, lqr_theta(-0.3, 0.4)], n=10, seed=3)
+    theta = lqr_theta(-0.2, 0.45)
+    want = ReturnEstimator(TB.policy, mem, se_form="per_decision").evaluate(theta).se[0]
+
+    def gesdd_fails(*args, **kwargs):
+        raise np.linalg.LinAlgError("SVD did not converge")
+
+    monkeypatch.setattr(np.linalg, "svd", gesdd_fails)
+    got = ReturnEstimator(TB.policy, mem, se_form="per_decision").evaluate(theta).se[0]
+    assert np.isfinite(got) and got == pytest.approx(want, rel=1e-9)
+
+
 def test_se_form_is_validated():
     with pytest.raises(ValueError, match="se_form"):
         ReturnEstimator(TB.policy, _lqr_memory([THETA0], n=2), se_form="bootstrap")
