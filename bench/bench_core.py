@@ -12,7 +12,9 @@ the stored states' features (same run, for the ratio).
 
 The isps/ours comparison times ``learner.propose`` of each on the same 500-trial memory of
 real trials (isps: its local search, and its GP step where it takes one), alternating
-the two so that machine load hits both alike.
+the two so that machine load hits both alike; and isps once more with the per-decision
+standard error throughout (``se_form`` "per_decision"), so that both of the standard errors
+isps uses (before and after a run has improved, ``se_form_improved``) are timed.
 
 Prints a Markdown table; results are copied into docs/benchmarks.md.
 """
@@ -96,6 +98,9 @@ def propose_ratio(testbed: str, n_trials: int = 500, repeats: int = 5) -> dict:
 
     mem, policy = testbed_memory(testbed, n_trials)
     learners = {a: make_learner(a, policy, np.random.default_rng(0)) for a in ("ours", "isps")}
+    # isps's standard error is the per-decision one once a run has improved (se_form_improved), the
+    # trajectory one before; this memory is one or the other, so time the other form too
+    learners["isps_pd"] = make_learner("isps", policy, np.random.default_rng(0), se_form="per_decision")
     for lr in learners.values():
         lr.propose(mem)  # builds the mixture cache (once per new batch in a run, not per call)
     times = {a: [] for a in learners}
@@ -108,6 +113,8 @@ def propose_ratio(testbed: str, n_trials: int = 500, repeats: int = 5) -> dict:
     med = {a: float(np.median(t)) for a, t in times.items()}
     d = {a: p.diagnostics for a, p in last.items()}
     return {"ours": med["ours"], "isps": med["isps"], "ratio": med["isps"] / med["ours"],
+            "isps_pd": med["isps_pd"], "ratio_pd": med["isps_pd"] / med["ours"],
+            "se_per_decision": bool(d["isps"]["se_per_decision"]),
             "global_step": d["isps"].get("global_step", 0.0),
             "steps": {a: (int(d[a]["inner_iterations"]), int(d[a]["evaluations"])) for a in d}}
 
@@ -137,13 +144,15 @@ def main(argv=None):
     print(f"machine: {platform.processor() or platform.machine()}, python {platform.python_version()}, numpy {np.__version__}")
     print()
     print("| memory | N trials | ours propose (s, median of 5) | isps propose (s) | isps / ours | "
-          "accepted steps / U_hat evaluations: ours, isps | isps took a GP step |")
-    print("|---|---|---|---|---|---|---|")
+          "accepted steps / U_hat evaluations: ours, isps | isps took a GP step | isps's standard error | "
+          "isps with the per-decision one throughout (s), / ours |")
+    print("|---|---|---|---|---|---|---|---|---|")
     for tb in (["acrobot"] if args.quick or args.isps else ["cartpole", "acrobot"]):
         r = propose_ratio(tb)
         st = r["steps"]
         print(f"| {tb} | 500 | {r['ours']:.3f} | {r['isps']:.3f} | {r['ratio']:.2f} | "
-              f"{st['ours'][0]} / {st['ours'][1]}, {st['isps'][0]} / {st['isps'][1]} | {'yes' if r['global_step'] else 'no'} |")
+              f"{st['ours'][0]} / {st['ours'][1]}, {st['isps'][0]} / {st['isps'][1]} | {'yes' if r['global_step'] else 'no'} | "
+              f"{'per-decision' if r['se_per_decision'] else 'trajectory'} | {r['isps_pd']:.3f}, {r['ratio_pd']:.2f} |")
     print()
     if args.isps:
         return
