@@ -12,6 +12,7 @@ its own U_hat) and, for LQR, the closed-form return of the local and the GP step
 policies run at iterations 16-20.
 
     python bench/isps_paired.py --base runs/old_isps5 runs/fresh_s5 --variant runs/v_sepd runs/fresh_sepd
+    python bench/isps_paired.py --base runs/v_harm0 runs/base69 --variant runs/v_seimp --seed 2 3 4 5 6 7 8 9
 """
 from __future__ import annotations
 
@@ -31,12 +32,13 @@ BUDGETS = {"lqr": (200, 500), "cartpole": (100, 250, 500), "mountain_car": (100,
            "acrobot": (100, 250, 500)}
 
 
-def runs(dirs: list[str], testbed: str) -> dict[str, list[dict]]:
-    """File name -> rows of every ``isps`` run of ``testbed`` in ``dirs`` (later directories win)."""
+def runs(dirs: list[str], testbed: str, seeds: list[int] | None = None) -> dict[str, list[dict]]:
+    """File name -> rows of every ``isps`` run of ``testbed`` in ``dirs`` (later directories win), of ``seeds`` only if given."""
     out = {}
     for d in dirs:
         for p in sorted(Path(d).glob(f"{testbed}__isps__p*__s*.csv")):
-            out[p.name] = ex.read_run(p)[0]
+            if seeds is None or int(p.stem.rsplit("__s", 1)[1]) in seeds:
+                out[p.name] = ex.read_run(p)[0]
     return out
 
 
@@ -56,9 +58,10 @@ def main(argv=None) -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--base", nargs="+", required=True)
     ap.add_argument("--variant", nargs="+", required=True)
+    ap.add_argument("--seed", type=int, nargs="+", help="only the runs of these learner seeds (default all)")
     args = ap.parse_args(argv)
     for tb, budgets in BUDGETS.items():
-        base, var = runs(args.base, tb), runs(args.variant, tb)
+        base, var = runs(args.base, tb, args.seed), runs(args.variant, tb, args.seed)
         names = sorted(set(base) & set(var))
         if not names:
             continue

@@ -245,8 +245,9 @@ def test_the_standard_error_is_the_per_decision_one_once_the_run_has_improved(im
           for f in ReturnEstimator.SE_FORMS}
     assert abs(se["per_decision"] - se["trajectory"]) > 0.03 * se["trajectory"]  # the test can tell them apart
     assert p.diagnostics["start_se"] == pytest.approx(se[form], rel=1e-12)
-    assert learner.recommend(mem).diagnostics["lcb"] == pytest.approx(
-        learner.last_result.objective, rel=1e-12)  # the final policy is searched with the same standard error
+    # the final policy is searched with the same standard error, also by a learner that never proposed
+    fresh = TrustRegionISPSLearner(TB.policy, make_config("isps"), np.random.default_rng(0))
+    assert fresh.recommend(mem).diagnostics["lcb"] == pytest.approx(learner.last_result.objective, rel=1e-12)
 
 
 @pytest.mark.parametrize("gate, improved, ei, global_step", [

@@ -379,7 +379,7 @@ class TrustRegionISPSLearner(Learner):
         improved: any positive improvement): then the GP step."""
         self._calibrate(memory)
         self._calibrate_region(memory)
-        self._prepare_search(memory)
+        improved = self._prepare_search(memory)
         result = self.last_result = self.search.search(memory)
         est = self.search._estimator
         se0 = float(est.evaluate(result.path[0], baseline=False).se[0])  # se needs no baseline
@@ -393,7 +393,6 @@ class TrustRegionISPSLearner(Learner):
         harm_stop = 0 < self.config.explore_harm <= self.harm
         if not gain >= self.config.explore_below * se0 and memory.n_trials >= 2 and not harm_stop:
             theta, predicted, ei, rep = self._global_step(memory)
-            improved = self.improved(memory)
             d.update({"gp_predicted": predicted, "gp_ei": ei, "improved": float(improved)})
             gated = self.gated(improved)
             if (not gated and ei > 0) or (gated and ei >= self.config.explore_ei * se0):
@@ -427,11 +426,16 @@ class TrustRegionISPSLearner(Learner):
                   "predicted": float(result.u_hat)})
         return Proposal(result.theta, self.config.trials_per_iteration, d)
 
-    def _prepare_search(self, memory: TrialMemory) -> None:
-        """Hand the search the trust region's radius and the standard error for the run's state (se_form*)."""
+    def _prepare_search(self, memory: TrialMemory) -> bool:
+        """Hand the search the trust region's radius and the standard error for the run's state (se_form*).
+
+        Returns whether the run has improved on its first policy (:meth:`improved`).
+        """
         self.search.radius = self.radius
+        improved = self.improved(memory)
         cfg = self.config
-        self.search.se_form = cfg.se_form_improved if self.improved(memory) else cfg.se_form
+        self.search.se_form = cfg.se_form_improved if improved else cfg.se_form
+        return improved
 
     def improved(self, memory: TrialMemory) -> bool:
         """Is the best past policy's mean return above the first policy's by more than ``tr_z`` standard errors?"""
