@@ -112,6 +112,7 @@ from isps_ros.estimators import Estimate, ReturnEstimator, log_ess
 from isps_ros.learners.base import Learner, Proposal
 from isps_ros.policies import Policy
 from isps_ros.surrogate import PolicyGP, search_box
+from isps_ros.testbeds import return_upper_bound
 from isps_ros.search import ESSSearch, SearchConfig
 from isps_ros.trial import TrialMemory
 
@@ -151,6 +152,11 @@ class ISPSConfig(SearchConfig):
     #: tr_z standard errors; before that, every stalled local step is replaced by a GP step whose expected
     #: improvement is above zero) or "always"
     explore_gate: str = "improved"
+    #: "improved" also needs the best mean to have closed this fraction of the gap from the first policy's
+    #: mean to the testbed's upper bound on the return (Testbed.return_upper_bound; 0 for the paper's
+    #: testbeds), so that a failing start's gain of a few return units is not an improvement (0: no such
+    #: requirement; none either where no bound is known)
+    improve_fraction: float = 0.0
     #: stop taking global steps once this many of them realised a mean significantly (tr_z standard
     #: errors) below the first policy's (0, the default: never stop; it kept failing cartpole starts failing)
     explore_harm: int = 0
@@ -205,6 +211,8 @@ class ISPSConfig(SearchConfig):
             raise ValueError(f"gp_grow_z must be >= 0, got {self.gp_grow_z!r}")
         if not self.tr_z > 0:
             raise ValueError(f"tr_z must be > 0, got {self.tr_z!r}")
+        if not 0 <= self.improve_fraction < 1:
+            raise ValueError(f"improve_fraction must lie in [0, 1), got {self.improve_fraction!r}")
 
 
 class PessimisticSearch(ESSSearch):
@@ -438,10 +446,16 @@ class TrustRegionISPSLearner(Learner):
         return improved
 
     def improved(self, memory: TrialMemory) -> bool:
-        """Is the best past policy's mean return above the first policy's by more than ``tr_z`` standard errors?"""
+        """Is the best past policy's mean return above the first policy's by more than ``tr_z`` standard errors,
+        and (``improve_fraction``) by that fraction of the first mean's distance to the return's upper bound?"""
         _, means, sems = self.policy_means(memory)
         b = int(np.argmax(means))
-        return bool(means[b] - means[0] > self.config.tr_z * np.hypot(sems[b], sems[0]))
+        gain = means[b] - means[0]
+        cfg = self.config
+        if not gain > cfg.tr_z * np.hypot(sems[b], sems[0]):
+            return False
+        bound = return_upper_bound(memory.testbed)
+        return bool(not cfg.improve_fraction or bound is None or gain >= cfg.improve_fraction * (bound - means[0]))
 
     def gated(self, improved: bool) -> bool:
         """Does exploration have to prove itself (the EI gate, significant beats to grow the region)?

@@ -74,5 +74,17 @@ def make(name: str, **kwargs) -> Testbed:
     return getattr(import_module(module), cls)(**kwargs)
 
 
-__all__ = ["TESTBEDS", "GYM_OPTIONS", "GymOptions", "check_name", "is_gym_name", "make", "testbed_options",
-           "Testbed", "Rollout"]
+def return_upper_bound(name) -> float | None:
+    """The upper bound on the return that testbed ``name`` declares (:attr:`Testbed.return_upper_bound`).
+
+    None for a ``gym:<id>`` name, an unknown one or None (a robot's memory without a
+    registered testbed): no bound is known.  Needs no testbed instance.
+    """
+    if name not in _REGISTRY:
+        return None
+    module, cls = _REGISTRY[name]
+    return getattr(import_module(module), cls).return_upper_bound
+
+
+__all__ = ["TESTBEDS", "GYM_OPTIONS", "GymOptions", "check_name", "is_gym_name", "make", "return_upper_bound",
+           "testbed_options", "Testbed", "Rollout"]

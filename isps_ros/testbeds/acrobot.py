@@ -303,6 +303,7 @@ class AcrobotTestbed(Testbed):
     """
 
     name = "acrobot"
+    return_upper_bound = 0.0  # every reward is <= 0
     state_names = ("theta1", "theta1_dot", "theta2", "theta2_dot")
     action_names = ("u",)
 

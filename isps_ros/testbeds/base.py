@@ -96,6 +96,10 @@ class Testbed(ABC):
     action_names : tuple of str
     worst_return : float
         The worst possible return (used by the initial-policy pool, Section 7).
+    return_upper_bound : float or None
+        An upper bound on the return, None where none is known.  The four paper testbeds
+        have rewards <= 0, so 0; ``isps`` uses it to tell a real improvement from a tiny
+        one (:attr:`~isps_ros.learners.isps.ISPSConfig.improve_fraction`).
     """
 
     name: str
@@ -104,6 +108,7 @@ class Testbed(ABC):
     state_names: tuple[str, ...]
     action_names: tuple[str, ...]
     worst_return: float
+    return_upper_bound: float | None = None
 
     @abstractmethod
     def rollout(self, theta: np.ndarray, n_trials: int, rng: np.random.Generator) -> Rollout:

@@ -180,6 +180,7 @@ class CartpoleTestbed(Testbed):
     """
 
     name = "cartpole"
+    return_upper_bound = 0.0  # every reward is <= 0
     state_names = ("x", "x_dot", "theta", "theta_dot")
     action_names = ("u",)
 

@@ -208,6 +208,7 @@ class LQRTestbed(Testbed):
     """
 
     name = "lqr"
+    return_upper_bound = 0.0  # every reward is <= 0
     state_names = ("x",)
     action_names = ("u",)
     worst_return = -np.inf

@@ -179,6 +179,7 @@ class MountainCarTestbed(Testbed):
     """
 
     name = "mountain_car"
+    return_upper_bound = 0.0  # every reward is <= 0
     state_names = ("x", "x_dot", "f")
     action_names = ("u",)
 
