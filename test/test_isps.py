@@ -228,6 +228,27 @@ def test_improved_compares_the_best_policy_with_the_first_by_standard_errors():
     assert not learner.improved(_lqr_memory([better, start]))  # the first policy is the best
 
 
+@pytest.mark.parametrize("testbed, means, fraction, improved", [
+    ("cartpole", [-380.0, -376.0], 0.0, True),    # 4 above the first at 1.4 s.e. each side: significant
+    ("cartpole", [-380.0, -376.0], 0.05, False),  # ... but 1% of the way from -380 to the bound 0
+    ("cartpole", [-380.0, -361.0], 0.05, True),   # 5% of the way: 19
+    ("cartpole", [-380.0, -361.1], 0.05, False),
+    (None, [-380.0, -376.0], 0.05, True),         # no known bound (a robot's memory): significance alone
+    ("cartpole", [-380.0, -378.0], 0.0, False),   # 2 at s.e. 1.4 each side: not significant
+])
+def test_improved_needs_a_fraction_of_the_gap_to_the_return_bound(monkeypatch, testbed, means, fraction, improved):
+    learner = TrustRegionISPSLearner(make("cartpole").policy, make_config("isps", improve_fraction=fraction),
+                                     np.random.default_rng(0))
+    monkeypatch.setattr(learner, "policy_means", lambda m: (None, np.array(means), np.array([1.0, 1.0])))
+    assert learner.improved(TrialMemory(testbed, 5)) == improved
+
+
+def test_improve_fraction_is_validated():
+    for bad in (-0.1, 1.0, float("nan")):
+        with pytest.raises(ValueError, match="improve_fraction"):
+            make_config("isps", improve_fraction=bad)
+
+
 @pytest.mark.parametrize("improved", [False, True])
 def test_the_standard_error_is_the_per_decision_one_once_the_run_has_improved(improved):
     # before: the trajectory standard error (a failing start's stalled steps explore); after: the tighter
@@ -421,6 +442,23 @@ def test_isps_does_not_end_below_its_start_on_cartpole(p):
     first, last = reports[0], reports[-5:]
     se = np.std([t.discounted_return() for t in first.trials], ddof=1) / np.sqrt(len(first.trials))
     assert np.mean([r.mean_return for r in last]) > first.mean_return - 2 * se
+
+
+@pytest.mark.parametrize("improve_fraction", [0.0, 0.05])
+def test_isps_leaves_a_failing_cartpole_start_once_a_few_steps_of_survival_are_no_improvement(improve_fraction):
+    # the run from pool policy 0 with learner seed 2 (docs/results.md, session 11): every trial falls
+    # (about -380); batches that fall a few steps later beat the first by 3.9 at 2.2 standard errors.
+    # With significance alone that is "improved" at iteration 4, the EI gate then refuses the GP steps
+    # and the run never leaves -371..-384; with the default fraction its GP steps find a balancing
+    # policy (mean above -300) by iteration 10
+    from isps_ros.experiment import run_metadata
+
+    meta = run_metadata("cartpole", "isps", 0, 2, 50, 10)
+    reports = run_in_process("cartpole", "isps", theta0=meta["theta0"], iterations=12, trials_per_iteration=10,
+                             seed=2, sim_seed=meta["sim_seed"], per_trial=False,
+                             config=make_config("isps", trials_per_iteration=10, improve_fraction=improve_fraction))
+    best = max(r.mean_return for r in reports)
+    assert (best > -300) == (improve_fraction > 0), [round(r.mean_return, 1) for r in reports]
 
 
 @pytest.mark.parametrize("se_form_improved", ["trajectory", "per_decision"])

@@ -115,3 +115,18 @@ def test_grad_log_prob_writes_into_out(name):
     got = tb.policy.grad_log_prob(THETAS[name], roll.states, roll.actions, out=buf)
     assert got is buf
     np.testing.assert_array_equal(buf, want)
+
+
+@pytest.mark.parametrize("name", TESTBEDS)
+def test_return_upper_bound_bounds_every_reward_and_needs_no_instance(name):
+    from isps_ros.testbeds import return_upper_bound
+    from isps_ros.testbeds.pool import initial_policy_pool
+
+    bound = return_upper_bound(name)
+    assert bound == make(name).return_upper_bound == 0.0
+    rng = np.random.default_rng(3)
+    for theta in [THETAS[name], *initial_policy_pool(name, n=3, seed=1)]:
+        ro = make(name).rollout(theta, 4, rng)
+        assert np.all(ro.rewards[ro.mask] <= bound)  # so every return is <= bound
+        assert np.all(ro.returns <= bound)
+    assert return_upper_bound("gym:Pendulum-v1") is None and return_upper_bound(None) is None

@@ -75,7 +75,10 @@ and changes three things:
    smallest region would explore for the rest of the run.  A re-run neither grows nor
    shrinks the region, nor counts towards ``explore_harm``.  Every trial of such a step joins the
    memory and the importance-sampled search like any other.  Once the run has *improved* -- its best
-   policy's mean return beats its first policy's by ``tr_z`` standard errors -- a global
+   policy's mean return beats its first policy's by ``tr_z`` standard errors and by
+   ``improve_fraction`` (5%) of the way from the first policy's mean to the return's upper
+   bound (:attr:`~isps_ros.testbeds.base.Testbed.return_upper_bound`, 0 for the paper's
+   testbeds; where none is known, significance alone) -- a global
    step also needs an expected improvement of at least ``explore_ei`` (0.01) standard
    errors of U_hat; before that it needs only a positive one.  This is how the learner
    tells "flat and failing" (cartpole's failing pool policies: every trial fails alike,
@@ -91,7 +94,12 @@ and changes three things:
    ``tr_z`` standard errors.  On cartpole, whose starts' batches have standard errors of
    2-9, small deficits count as significant: two exploratory batches 17 and 20 below a
    failing start of -346.6 ended for good the exploration that finds the good region
-   (docs/results.md).
+   (docs/results.md).  The fraction is what keeps a failing start failing no longer: a
+   cartpole policy that falls at step 20 scores about -380, and one whose batches fall a few
+   steps later beats it by 4 at 2 standard errors, which used to count as improved and so
+   switched on the gate (and the tighter standard error) while every trial still failed;
+   the GP step, whose expected improvement on such a plateau is 1e-11, was then refused
+   for the rest of the run (docs/results.md, session 11).
 
 The final policy (:meth:`recommend`, what the run hands over) is never a global step: it
 is the local search's best lower bound.  The trust region's state is in every proposal's
@@ -156,7 +164,7 @@ class ISPSConfig(SearchConfig):
     #: mean to the testbed's upper bound on the return (Testbed.return_upper_bound; 0 for the paper's
     #: testbeds), so that a failing start's gain of a few return units is not an improvement (0: no such
     #: requirement; none either where no bound is known)
-    improve_fraction: float = 0.0
+    improve_fraction: float = 0.05
     #: stop taking global steps once this many of them realised a mean significantly (tr_z standard
     #: errors) below the first policy's (0, the default: never stop; it kept failing cartpole starts failing)
     explore_harm: int = 0
