@@ -94,12 +94,12 @@ and changes three things:
    ``tr_z`` standard errors.  On cartpole, whose starts' batches have standard errors of
    2-9, small deficits count as significant: two exploratory batches 17 and 20 below a
    failing start of -346.6 ended for good the exploration that finds the good region
-   (docs/results.md).  The fraction is what keeps a failing start failing no longer: a
-   cartpole policy that falls at step 20 scores about -380, and one whose batches fall a few
-   steps later beats it by 4 at 2 standard errors, which used to count as improved and so
-   switched on the gate (and the tighter standard error) while every trial still failed;
-   the GP step, whose expected improvement on such a plateau is 1e-11, was then refused
-   for the rest of the run (docs/results.md, session 11).
+   (docs/results.md).  Why the fraction: a cartpole policy whose pole falls at step 20
+   scores about -380, and batches that fall a few steps later beat it by 4 at 2 standard
+   errors.  With significance alone that counted as improved, and switched on the gate (and
+   the tighter standard error) while every trial still failed; the GP step, whose expected
+   improvement on such a plateau is about 1e-11, was then refused for the rest of the run
+   (docs/results.md, session 11).
 
 The final policy (:meth:`recommend`, what the run hands over) is never a global step: it
 is the local search's best lower bound.  The trust region's state is in every proposal's
@@ -120,8 +120,8 @@ from isps_ros.estimators import Estimate, ReturnEstimator, log_ess
 from isps_ros.learners.base import Learner, Proposal
 from isps_ros.policies import Policy
 from isps_ros.surrogate import PolicyGP, search_box
-from isps_ros.testbeds import return_upper_bound
 from isps_ros.search import ESSSearch, SearchConfig
+from isps_ros.testbeds import return_upper_bound
 from isps_ros.trial import TrialMemory
 
 
