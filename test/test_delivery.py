@@ -164,7 +164,10 @@ def test_rerequest_before_any_simulator_is_matched_is_harmless(tmp_path, env):
     sim = None
     try:
         def early():
-            return [p for p in bagmod.read_bag(bag).progress if p.get("rerequest")] if bag.exists() else []
+            try:  # the learner may have created the file and not yet written MCAP's magic bytes
+                return [p for p in bagmod.read_bag(bag).progress if p.get("rerequest")]
+            except (bagmod.BagError, OSError):  # as n_bag_trials: MissingBagError included
+                return []
         first = wait_for(early, 30, "a re-request with no simulator running")
         sim = _sim(1, env, tmp_path, episode_delay=0.02)
         status = learner.wait(60)

@@ -157,7 +157,7 @@ class ISPSConfig(SearchConfig):
     #: improvement there is at least this many standard errors (0: no gate)
     explore_ei: float = 0.01
     #: when the explore_ei gate applies: "improved" (once the best policy's mean beats the first policy's by
-    #: tr_z standard errors; before that, every stalled local step is replaced by a GP step whose expected
+    #: tr_z standard errors and by improve_fraction of the way to the return's bound; before that, every stalled local step is replaced by a GP step whose expected
     #: improvement is above zero) or "always"
     explore_gate: str = "improved"
     #: "improved" also needs the best mean to have closed this fraction of the gap from the first policy's
