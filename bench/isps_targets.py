@@ -35,12 +35,12 @@ COMPARATORS = ("bo", "cmaes", "gp", "ours", "ps+m")
 AT = (100, 200, 250, 500)
 
 
-def wall_times(out: str) -> str:
-    """Worker seconds of the grid from the runs' JSON sidecars: in all, per testbed, per acrobot run."""
+def wall_times(outs: list[str]) -> str:
+    """Worker seconds of the grids in ``outs`` from the runs' JSON sidecars: in all, per testbed, per acrobot run."""
     import json
 
     t: dict = {}
-    for p in Path(out).glob("*__*__p*__s*.json"):
+    for p in (p for out in outs for p in Path(out).glob("*__*__p*__s*.json")):
         m = json.loads(p.read_text())
         t.setdefault((m["testbed"], m["algorithm"]), []).append(m["wall_time_s"])
     total = sum(sum(v) for v in t.values())
@@ -52,14 +52,21 @@ def wall_times(out: str) -> str:
     return "\n".join(lines)
 
 
-def load(out: str, seeds=None) -> dict:
-    """(testbed, algorithm) -> {(initial_policy, seed): rows} (only ``seeds`` if given)."""
+def load(outs: list[str], seeds=None) -> dict:
+    """(testbed, algorithm) -> {(initial_policy, seed): rows} over the grids in ``outs`` (only ``seeds`` if given).
+
+    A (testbed, algorithm, initial policy, seed) found in two of them is an error: the tables would count it once.
+    """
     runs: dict = {}
-    for p in sorted(Path(out).glob("*__*__p*__s*.csv")):
+    for p in sorted(p for out in outs for p in Path(out).glob("*__*__p*__s*.csv")):
         rows, meta = ex.read_run(p)
         if seeds is not None and meta["seed"] not in seeds:
             continue
-        runs.setdefault((meta["testbed"], meta["algorithm"]), {})[(meta["initial_policy"], meta["seed"])] = rows
+        per = runs.setdefault((meta["testbed"], meta["algorithm"]), {})
+        key = (meta["initial_policy"], meta["seed"])
+        if key in per:
+            raise SystemExit(f"{p}: run {p.stem} is in more than one of {outs}")
+        per[key] = rows
     return runs
 
 
@@ -106,7 +113,8 @@ def fresh_check(testbed: str, rows: list[dict], n: int, run: tuple[int, int]) ->
 
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--out", default="runs/reproduce")
+    ap.add_argument("--out", nargs="+", default=["runs/reproduce"],
+                    help="reproduction grid directories; several are pooled (e.g. the grid and its out-of-sample seeds)")
     ap.add_argument("--seed", type=int, nargs="+", help="only the runs of these learner seeds (default all)")
     ap.add_argument("--window", type=int, default=WINDOW,
                     help="iterations averaged for the value at a trial count (default 5; 1: that iteration alone)")
