@@ -184,9 +184,6 @@ class ISPSConfig(SearchConfig):
     #: step whose incumbent (the region's centre) has only one batch runs that policy again (noisy BO's
     #: replication: a lucky batch must be measured again before the search stays centred on it)
     gp_replicate: bool = True
-    #: a run that has not improved on its first policy re-opens the region to gp_region_max where it would
-    #: replicate (TuRBO's restart; session 11's acrobot sweep, an option, off)
-    gp_restart_unimproved: bool = False
 
     #: step direction in the trust region: "natural" (F^-1 g, F the trajectory Fisher information at the
     #: ascent's start; first trial step on the KL boundary) or "gradient" (steepest ascent in parameter units)
@@ -509,9 +506,6 @@ class TrustRegionISPSLearner(Learner):
         elif beat <= 0:  # (a beat within the noise is neither a success nor a failure)
             self._failures += 1
             if self._failures >= 2:
-                if self.region <= cfg.gp_region_min and cfg.gp_restart_unimproved and not self.improved(memory):
-                    self.region, self._failures = cfg.gp_region_max, 0  # TuRBO's restart, for a run still at its start
-                    return
                 if self.region <= cfg.gp_region_min and cfg.gp_replicate:
                     self._replicate = True
                 self.region, self._failures = max(self.region / 2, cfg.gp_region_min), 0
