@@ -115,15 +115,34 @@ class PolicyGP:
         return imp * norm.cdf(zz) + s * norm.pdf(zz)
 
     def maximise_ei(self, rng: np.random.Generator, n_random: int = 2000, n_polish: int = 3, xi: float = 0.01,
-                    box: tuple[np.ndarray, np.ndarray] | None = None) -> np.ndarray:
-        """The theta of largest EI in ``box`` (default: the model's box), shape (n,)."""
+                    box: tuple[np.ndarray, np.ndarray] | None = None,
+                    safe: tuple[float, float] | None = None) -> np.ndarray | None:
+        """The theta of largest EI in ``box`` (default: the model's box), shape (n,).
+
+        ``safe`` = (floor, z) restricts the search to the safe set {theta : mean(theta) - z sd(theta) >= floor}
+        (SafeOpt's, Sui et al. 2015: the posterior's lower bound above a floor); None when no candidate is safe.
+        """
         low, high = box if box is not None else (self.low, self.high)
         cands = low + (high - low) * rng.random((n_random, low.size))
-        ei = self.expected_improvement(cands, xi)
+
+        def value(x):
+            ei = self.expected_improvement(x, xi)
+            if safe is None:
+                return ei
+            m, s = self.predict(x)
+            return np.where(m - safe[1] * s >= safe[0], ei, -np.inf)
+
+        ei = value(cands)
+        if not np.any(np.isfinite(ei)):
+            return None
         best_x, best_v = cands[int(np.argmax(ei))], float(np.max(ei))
         for x0 in cands[np.argsort(-ei)[:n_polish]]:
+            if not np.isfinite(value(x0[None])[0]):
+                continue
             r = optimize.minimize(lambda x: -float(self.expected_improvement(x[None], xi)[0]), x0,
                                   method="L-BFGS-B", bounds=list(zip(low, high)))
-            if -r.fun > best_v:
-                best_x, best_v = r.x, -float(r.fun)
+            x = np.clip(r.x, low, high)
+            v = float(value(x[None])[0])
+            if v > best_v:
+                best_x, best_v = x, v
         return np.clip(best_x, low, high)

@@ -243,6 +243,12 @@ def test_improved_needs_a_fraction_of_the_gap_to_the_return_bound(monkeypatch, t
     assert learner.improved(TrialMemory(testbed, 5)) == improved
 
 
+def test_gp_safe_fraction_is_validated():
+    for bad in (-0.1, float("nan")):
+        with pytest.raises(ValueError, match="gp_safe_fraction"):
+            make_config("isps", gp_safe_fraction=bad)
+
+
 def test_improve_fraction_is_validated():
     for bad in (-0.1, 1.0, float("nan")):
         with pytest.raises(ValueError, match="improve_fraction"):
@@ -359,6 +365,79 @@ def test_an_exhausted_region_re_runs_its_incumbent_once(monkeypatch):
     assert not fresh._replicate
 
 
+@pytest.mark.parametrize("improved", [False, True])
+def test_an_exhausted_region_restarts_only_in_a_run_still_at_its_start(monkeypatch, improved):
+    # TuRBO's restart (gp_restart_unimproved): where the smallest region would replicate
+    theta = lqr_theta(-0.5, 0.3)
+    mem = _lqr_memory([THETA0, theta])
+    cfg = make_config("isps", gp_region=0.025, gp_region_min=0.025, gp_restart_unimproved=True)
+    learner = TrustRegionISPSLearner(TB.policy, cfg, np.random.default_rng(0))
+    monkeypatch.setattr(learner, "improved", lambda m: improved)
+    _, means, _ = learner.policy_means(mem)
+    learner._failures = 1
+    learner._last_global = (np.array(theta, float), float(means.max()) + 1.0, 0.0)  # a second failure
+    learner._calibrate_region(mem)
+    assert learner._failures == 0
+    if improved:  # a run that has improved replicates its incumbent, as without the option
+        assert learner.region == pytest.approx(0.025) and learner._replicate
+    else:
+        assert learner.region == pytest.approx(cfg.gp_region_max) and not learner._replicate
+
+
+@pytest.mark.parametrize("testbed, fraction, expect_safe", [("lqr", 0.5, True), ("lqr", 0.0, False),
+                                                            ("no-such-testbed", 0.5, False)])
+def test_global_step_searches_the_safe_set_relative_to_the_first_policy(monkeypatch, testbed, fraction, expect_safe):
+    # floor = GP mean - tr_z sd at the first policy, minus the fraction of its distance to the bound (0 on LQR)
+    mem = _lqr_memory([THETA0, lqr_theta(-0.5, 0.3), lqr_theta(-0.3, 0.4)])
+    mem.testbed = testbed
+    cfg = make_config("isps", gp_safe_fraction=fraction)
+    learner = TrustRegionISPSLearner(TB.policy, cfg, np.random.default_rng(0))
+    seen = {}
+    real_predict, real_max = PolicyGP.predict, PolicyGP.maximise_ei
+
+    def spy(gp, rng, **kw):
+        seen["safe"] = kw.get("safe")
+        m0, s0 = real_predict(gp, THETA0)
+        seen["floor"] = float(m0[0] - 2.0 * s0[0] - fraction * (0.0 - m0[0]))
+        return real_max(gp, rng, **kw)
+
+    monkeypatch.setattr(PolicyGP, "maximise_ei", spy)
+    theta, predicted, ei, _ = learner._global_step(mem)
+    if not expect_safe:
+        assert seen["safe"] is None
+        return
+    floor, z = seen["safe"]
+    assert z == cfg.tr_z and floor == pytest.approx(seen["floor"], rel=1e-12)
+    assert floor < float(np.mean(mem.returns()[:10]))  # below the first policy's own mean: the start is safe
+    # the step it takes is inside the safe set; with nothing safe there is no expected improvement
+    monkeypatch.setattr(PolicyGP, "maximise_ei", lambda gp, rng, **kw: None)
+    theta, predicted, ei, rep = learner._global_step(mem)
+    assert ei == 0.0 and rep is None
+
+
+def test_safe_global_step_lies_in_the_safe_set():
+    # a good first policy (-2.3) among worse ones: the free EI maximum is a gain the GP cannot vouch for
+    thetas = [lqr_theta(-0.8, 0.2), lqr_theta(-0.5, 0.3), lqr_theta(-0.3, 0.4), THETA0]
+    mem = _lqr_memory(thetas)
+
+    def step_and_bound(fraction):
+        cfg = make_config("isps", gp_safe_fraction=fraction, gp_region=1.0)
+        learner = TrustRegionISPSLearner(TB.policy, cfg, np.random.default_rng(0))
+        theta = learner._global_step(mem)[0]
+        th, means, sems = learner.policy_means(mem)
+        low, high = search_box(cfg.box_scale, "lqr", th[0])
+        low, high = np.minimum(low, th.min(axis=0)), np.maximum(high, th.max(axis=0))
+        gp = PolicyGP(low, high).fit(th, means, sems, np.random.default_rng([learner.seed, len(th)]))
+        (m0,), (s0,) = gp.predict(th[0])
+        (m,), (s,) = gp.predict(theta)
+        return m - 2.0 * s, m0 - 2.0 * s0 - 0.5 * (0.0 - m0)
+
+    lcb, floor = step_and_bound(0.5)
+    assert lcb >= floor
+    lcb_free, floor_free = step_and_bound(0.0)
+    assert floor_free == pytest.approx(floor) and lcb_free < floor  # without the safe set it would leave it
+
+
 def _learner_with_prediction(predicted, divergence):
     learner = TrustRegionISPSLearner(TB.policy, make_config("isps"), np.random.default_rng(0))
     learner._last = (np.array(THETA0, float), predicted, divergence)
@@ -397,6 +476,25 @@ def test_policy_gp_recovers_a_quadratic_and_its_ei_maximum_is_near_the_optimum()
     assert np.all(sd > 0)
     x = gp.maximise_ei(rng)
     assert np.linalg.norm(x - np.array([0.7, -0.4])) < 0.3
+
+
+def test_safe_ei_maximum_keeps_the_posterior_lower_bound_above_the_floor():
+    # f peaks at 0.7 but is measured only on [-2, 0]: the unconstrained EI goes beyond the data,
+    # the safe set (mean - 2 sd >= floor) stays where the GP is sure the return is high enough
+    rng = np.random.default_rng(1)
+    low, high = np.array([-2.0]), np.array([2.0])
+    X = np.linspace(-2.0, 0.0, 12)[:, None]
+    f = lambda x: -np.sum((x - 0.7) ** 2, axis=-1)  # noqa: E731
+    gp = PolicyGP(low, high).fit(X, f(X), np.full(12, 1e-3), rng)
+    free = gp.maximise_ei(np.random.default_rng(2))
+    floor = -0.2  # above every measured return (the best, at 0, is -0.49): safe only just beyond the data
+    safe = gp.maximise_ei(np.random.default_rng(2), safe=(floor, 2.0))
+    m, s = gp.predict(safe[None])
+    assert m[0] - 2.0 * s[0] >= floor
+    m_free, s_free = gp.predict(free[None])
+    assert m_free[0] - 2.0 * s_free[0] < floor  # the constraint binds: the free maximum is not safe
+    assert 0.0 < safe[0] < free[0]  # the safe one still moves beyond the data, towards the optimum
+    assert gp.maximise_ei(np.random.default_rng(2), safe=(1.0, 2.0)) is None  # nothing is that good: no step
 
 
 def test_global_step_is_centred_on_the_best_gp_mean_capped_by_the_policys_own_data():

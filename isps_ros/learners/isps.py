@@ -101,6 +101,21 @@ and changes three things:
    improvement on such a plateau is about 1e-11, was then refused for the rest of the run
    (docs/results.md, session 11).
 
+Two rules keep the global step from making a run worse than its start (session 12).  Where
+the smallest region would replicate but the run has not improved on its first policy, the
+region re-opens to its largest (``gp_restart_unimproved``; TuRBO's restart): an acrobot run
+still at its start otherwise spent its last 30-49 batches on perturbations of a policy
+around which nothing better had been found, and ended below it on average.  And the global
+step searches only the *safe set* (``gp_safe_fraction``; SafeOpt, Sui et al. 2015, as in
+safe controller tuning on robots, Berkenkamp et al. 2016): the thetas where the GP's lower
+bound, mean - ``tr_z`` sd, is at least the same bound at the first policy minus
+``gp_safe_fraction`` (a half) of the first policy's GP mean's distance to the return's upper
+bound.  A good start (acrobot's -80) thus keeps its exploration near what the GP knows is
+about as good, while a failing one (cartpole's -380: a floor below any return) explores the
+whole region.  The start itself is always (nearly) safe.  Where no upper bound is known
+(``gym:<id>``) there is no safe set; where nothing in the region is safe, the expected
+improvement is zero and the local step is taken.
+
 The final policy (:meth:`recommend`, what the run hands over) is never a global step: it
 is the local search's best lower bound.  The trust region's state is in every proposal's
 diagnostics, hence in the progress messages of a bag; :meth:`restore` takes it back on
@@ -184,6 +199,13 @@ class ISPSConfig(SearchConfig):
     #: step whose incumbent (the region's centre) has only one batch runs that policy again (noisy BO's
     #: replication: a lucky batch must be measured again before the search stays centred on it)
     gp_replicate: bool = True
+    #: a run that has not improved on its first policy re-opens the region to gp_region_max where it would
+    #: replicate (TuRBO's restart)
+    gp_restart_unimproved: bool = False
+    #: the global step searches only the safe set, where the GP's lower bound mean - tr_z sd is at least
+    #: the GP's at the first policy minus this fraction of its distance to the return's upper bound
+    #: (SafeOpt; 0: no safe set, nor where no bound is known)
+    gp_safe_fraction: float = 0.0
 
     #: step direction in the trust region: "natural" (F^-1 g, F the trajectory Fisher information at the
     #: ascent's start; first trial step on the KL boundary) or "gradient" (steepest ascent in parameter units)
@@ -219,6 +241,8 @@ class ISPSConfig(SearchConfig):
             raise ValueError(f"gp_grow_z must be >= 0, got {self.gp_grow_z!r}")
         if not self.tr_z > 0:
             raise ValueError(f"tr_z must be > 0, got {self.tr_z!r}")
+        if not 0 <= self.gp_safe_fraction:
+            raise ValueError(f"gp_safe_fraction must be >= 0, got {self.gp_safe_fraction!r}")
         if not 0 <= self.improve_fraction < 1:
             raise ValueError(f"improve_fraction must lie in [0, 1), got {self.improve_fraction!r}")
 
@@ -506,6 +530,9 @@ class TrustRegionISPSLearner(Learner):
         elif beat <= 0:  # (a beat within the noise is neither a success nor a failure)
             self._failures += 1
             if self._failures >= 2:
+                if self.region <= cfg.gp_region_min and cfg.gp_restart_unimproved and not self.improved(memory):
+                    self.region, self._failures = cfg.gp_region_max, 0  # TuRBO's restart, for a run still at its start
+                    return
                 if self.region <= cfg.gp_region_min and cfg.gp_replicate:
                     self._replicate = True
                 self.region, self._failures = max(self.region / 2, cfg.gp_region_min), 0
@@ -528,7 +555,15 @@ class TrustRegionISPSLearner(Learner):
         b = incumbent_index(gp_means, means, sems, cfg.tr_z)
         incumbent = thetas[b]
         half = 0.5 * self.region * (high - low)
-        theta = gp.maximise_ei(rng, box=(np.maximum(low, incumbent - half), np.minimum(high, incumbent + half)))
+        safe = None
+        bound = return_upper_bound(memory.testbed)
+        if cfg.gp_safe_fraction and bound is not None:
+            m0, s0 = gp.predict(thetas[0])
+            safe = (float(m0[0] - cfg.tr_z * s0[0] - cfg.gp_safe_fraction * max(bound - m0[0], 0.0)), cfg.tr_z)
+        theta = gp.maximise_ei(rng, box=(np.maximum(low, incumbent - half), np.minimum(high, incumbent + half)),
+                               safe=safe)
+        if theta is None:  # nothing safe in the region: no expected improvement (the local step is taken)
+            return np.array(incumbent), float(gp_means[b]), 0.0, None
         rep = None
         if self._replicate and int(np.sum(np.all(thetas == incumbent, axis=1))) == 1:
             rep = (np.array(incumbent), float(gp_means[b]))
