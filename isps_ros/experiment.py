@@ -403,8 +403,9 @@ def run_grid(cfg: ExperimentConfig, log: Callable[[str], None] | None = None) ->
     The ETA is the mean wall time of the finished runs of the same (testbed, algorithm)
     -- or of all finished runs -- summed over the remaining runs, divided by the workers;
     one run of every (testbed, algorithm) goes first (:func:`scouts_first`) so that
-    estimate exists early.  With ``workers > 1`` the workers are spawned
-    (:func:`worker_pool`), so a script calling this needs the usual
+    estimate exists early.  The workers are spawned with one BLAS thread each
+    (:func:`worker_pool`; with ``workers`` 1 too, so a run's CSV does not depend on the
+    number of workers), so a script calling this needs the usual
     ``if __name__ == "__main__":`` guard.
 
     Returns
@@ -441,26 +442,21 @@ def run_grid(cfg: ExperimentConfig, log: Callable[[str], None] | None = None) ->
 
     pending = {}
     if todo:
-        if cfg.workers <= 1:
-            for i, a in enumerate(todo):
-                name, dt = _task(a)
+        # even one worker is a spawned process with one BLAS thread: a threaded BLAS sums in another
+        # order, and over 50 iterations that changes a run (cartpole isps policy 5 seed 0 from iteration 17)
+        with worker_pool(max(1, cfg.workers)) as ex:
+            for a in todo:
+                pending[ex.submit(_task, a)] = a
+            left = list(todo)
+            for fut in as_completed(pending):
+                a = pending[fut]
+                name, dt = fut.result()
+                left.remove(a)
                 times.setdefault((a[0], a[1]), []).append(dt)
                 ran.append(name)
-                log(format_progress(len(ran), len(todo), time.perf_counter() - t0, eta(todo[i + 1:]), name))
-        else:
-            with worker_pool(cfg.workers) as ex:
-                for a in todo:
-                    pending[ex.submit(_task, a)] = a
-                left = list(todo)
-                for fut in as_completed(pending):
-                    a = pending[fut]
-                    name, dt = fut.result()
-                    left.remove(a)
-                    times.setdefault((a[0], a[1]), []).append(dt)
-                    ran.append(name)
-                    e = eta(left)
-                    log(format_progress(len(ran), len(todo), time.perf_counter() - t0,
-                                        0.0 if not left else e, name))
+                e = eta(left)
+                log(format_progress(len(ran), len(todo), time.perf_counter() - t0,
+                                    0.0 if not left else e, name))
     wall = time.perf_counter() - t0
     log(f"grid: done, {len(ran)} runs in {wall:.1f} s")
     return {"ran": ran, "skipped": skipped, "wall_time_s": wall}

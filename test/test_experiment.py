@@ -148,6 +148,22 @@ def test_one_run_of_every_testbed_and_algorithm_goes_first():
                                       ("lqr", "ours", 1), ("lqr", "gp", 1), ("acrobot", "ours", 1)]
 
 
+def test_one_worker_is_also_a_spawned_process_with_one_blas_thread(monkeypatch, tmp_path):
+    # a run's CSV must not depend on --workers: in process, a threaded BLAS sums in another order
+    used = []
+    real = ex.worker_pool
+
+    def spy(workers):
+        used.append(workers)
+        return real(workers)
+
+    monkeypatch.setattr(ex, "worker_pool", spy)
+    cfg = ex.ExperimentConfig(testbeds=["lqr"], algorithms=["gp"], initial_policies=[0], iterations=2, workers=1,
+                              out=str(tmp_path))
+    assert ex.run_grid(cfg, log=lambda s: None)["ran"] == ["lqr__gp__p0__s0"]
+    assert used == [1]
+
+
 def test_grid_workers_get_one_blas_thread_and_the_parent_keeps_its_environment(monkeypatch):
     for k in ex.BLAS_THREAD_VARIABLES:
         monkeypatch.delenv(k, raising=False)
