@@ -300,7 +300,8 @@ def test_global_steps_stop_after_two_that_made_the_policy_worse_than_its_start(m
     start, unstable = THETA0, lqr_theta(-1.9, 0.5)  # |A + L| > 1: far worse than the start
     assert lqr_expected_return(unstable) < lqr_expected_return(start) - 10
     extra = {} if explore_harm is None else {"explore_harm": explore_harm}
-    cfg = make_config("isps", explore_below=1e9, **extra)  # the local step always stalls
+    # the local step always stalls; no safe set, which would refuse the GP step next to unstable gains
+    cfg = make_config("isps", explore_below=1e9, gp_safe_fraction=0.0, **extra)
     learner = TrustRegionISPSLearner(TB.policy, cfg, np.random.default_rng(0))
     monkeypatch.setattr(learner, "improved", lambda m: False)
     mem = _lqr_memory([start])
@@ -340,7 +341,8 @@ def test_global_region_grows_only_after_a_significant_beat_once_improved(monkeyp
 
 def test_an_exhausted_region_re_runs_its_incumbent_once(monkeypatch):
     start, theta = THETA0, lqr_theta(-0.5, 0.3)
-    cfg = make_config("isps", explore_below=1e9, gp_region=0.025, gp_region_min=0.025)  # local step stalls
+    cfg = make_config("isps", explore_below=1e9, gp_region=0.025, gp_region_min=0.025,  # local step stalls
+                      gp_restart_unimproved=False)  # (with it, a run not improved restarts instead: below)
     learner = TrustRegionISPSLearner(TB.policy, cfg, np.random.default_rng(0))
     monkeypatch.setattr(learner, "improved", lambda m: False)
     mem = _lqr_memory([start, theta])

@@ -110,11 +110,11 @@ step searches only the *safe set* (``gp_safe_fraction``; SafeOpt, Sui et al. 201
 safe controller tuning on robots, Berkenkamp et al. 2016): the thetas where the GP's lower
 bound, mean - ``tr_z`` sd, is at least the same bound at the first policy minus
 ``gp_safe_fraction`` (a half) of the first policy's GP mean's distance to the return's upper
-bound.  A good start (acrobot's -80) thus keeps its exploration near what the GP knows is
-about as good, while a failing one (cartpole's -380: a floor below any return) explores the
-whole region.  The start itself is always (nearly) safe.  Where no upper bound is known
-(``gym:<id>``) there is no safe set; where nothing in the region is safe, the expected
-improvement is zero and the local step is taken.
+bound.  A good start (acrobot's -80) thus explores only where the GP's lower bound is at most
+40 below its lower bound at the start, while a failing one (cartpole's -380) has a floor near
+-570, which bounds little.  The first policy itself is always in the safe set.  Where no
+upper bound is known (``gym:<id>``) there is no safe set; where nothing in the region is safe,
+the expected improvement is zero and the local step is taken.
 
 The final policy (:meth:`recommend`, what the run hands over) is never a global step: it
 is the local search's best lower bound.  The trust region's state is in every proposal's
@@ -201,11 +201,11 @@ class ISPSConfig(SearchConfig):
     gp_replicate: bool = True
     #: a run that has not improved on its first policy re-opens the region to gp_region_max where it would
     #: replicate (TuRBO's restart)
-    gp_restart_unimproved: bool = False
+    gp_restart_unimproved: bool = True
     #: the global step searches only the safe set, where the GP's lower bound mean - tr_z sd is at least
     #: the GP's at the first policy minus this fraction of its distance to the return's upper bound
     #: (SafeOpt; 0: no safe set, nor where no bound is known)
-    gp_safe_fraction: float = 0.0
+    gp_safe_fraction: float = 0.5
 
     #: step direction in the trust region: "natural" (F^-1 g, F the trajectory Fisher information at the
     #: ascent's start; first trial step on the KL boundary) or "gradient" (steepest ascent in parameter units)
