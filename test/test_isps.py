@@ -480,27 +480,6 @@ def test_policy_gp_recovers_a_quadratic_and_its_ei_maximum_is_near_the_optimum()
     assert np.linalg.norm(x - np.array([0.7, -0.4])) < 0.3
 
 
-def test_median_floor_keeps_an_agreeing_batch_from_looking_exact():
-    # three LQR policies of 10 trials: the floor lifts the within sd below the median to it
-    mem = TrialMemory("lqr", 2)
-    rng = np.random.default_rng(0)
-    for k in range(3):
-        th = lqr_theta(-0.1 * (k + 1), 0.5)
-        ro = TB.rollout(th, 10, rng)
-        trials = ro.to_trials(th, "lqr", f"p{k}", [f"p{k}/{i}" for i in range(10)])
-        mem.extend(trials)
-    learner = TrustRegionISPSLearner(TB.policy, make_config("isps"), np.random.default_rng(0))
-    R = mem.returns()
-    idx = mem.arrays().policy_index
-    sd = np.array([np.std(R[idx == j], ddof=1) for j in range(3)])
-    assert np.min(sd) < np.median(sd)  # the floor binds for one policy
-    _, means, sems = learner.policy_means(mem)
-    np.testing.assert_allclose(sems, sd / np.sqrt(10), rtol=1e-12)
-    _, means_f, sems_f = learner.policy_means(mem, median_floor=True)
-    np.testing.assert_array_equal(means_f, means)
-    np.testing.assert_allclose(sems_f, np.maximum(sd, np.median(sd)) / np.sqrt(10), rtol=1e-12)
-
-
 def test_safe_ei_maximum_keeps_the_posterior_lower_bound_above_the_floor():
     # f peaks at 0.7 but is measured only on [-2, 0]: the unconstrained EI goes beyond the data,
     # the safe set (mean - 2 sd >= floor) stays where the GP is sure the return is high enough

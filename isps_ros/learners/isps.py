@@ -206,9 +206,6 @@ class ISPSConfig(SearchConfig):
     #: the GP's at the first policy minus this fraction of its distance to the return's upper bound
     #: (SafeOpt; 0: no safe set, nor where no bound is known)
     gp_safe_fraction: float = 0.5
-    #: the GP's noise for each policy's mean uses a within variance of at least the median of the
-    #: policies' (a batch of 10 agreeing trials, such as acrobot's lucky balanced ones, is not exact)
-    gp_noise_floor: bool = False
 
     #: step direction in the trust region: "natural" (F^-1 g, F the trajectory Fisher information at the
     #: ascent's start; first trial step on the KL boundary) or "gradient" (steepest ascent in parameter units)
@@ -499,13 +496,8 @@ class TrustRegionISPSLearner(Learner):
         """
         return self.config.explore_gate == "always" or improved
 
-    def policy_means(self, memory: TrialMemory, median_floor: bool = False
-                     ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """Every past policy's theta (J, n), mean return (J,) and its standard error (J,).
-
-        With ``median_floor`` each policy's within variance is at least the median of the
-        policies' within variances (10 agreeing trials do not make a batch exact).
-        """
+    def policy_means(self, memory: TrialMemory) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Every past policy's theta (J, n), mean return (J,) and its standard error (J,)."""
         R = memory.returns(self.config.gamma)
         idx = memory.arrays().policy_index
         J = len(memory.policies)
@@ -514,8 +506,6 @@ class TrustRegionISPSLearner(Learner):
         var = np.bincount(idx, weights=(R - mean[idx]) ** 2, minlength=J) / np.maximum(n - 1, 1)
         pooled = float(np.sum(var * np.maximum(n - 1, 0)) / max(np.sum(np.maximum(n - 1, 0)), 1))
         var = np.where(n > 1, var, pooled)
-        if median_floor and np.any(n > 1):
-            var = np.maximum(var, float(np.median(var[n > 1])))
         keep = n > 0
         return memory.policy_thetas[keep], mean[keep], np.sqrt(var[keep] / n[keep])
 
@@ -557,11 +547,10 @@ class TrustRegionISPSLearner(Learner):
         """
         cfg = self.config
         thetas, means, sems = self.policy_means(memory)
-        gp_sems = self.policy_means(memory, median_floor=True)[2] if cfg.gp_noise_floor else sems
         low, high = search_box(cfg.box_scale, memory.testbed, thetas[0])
         low, high = np.minimum(low, thetas.min(axis=0)), np.maximum(high, thetas.max(axis=0))
         rng = np.random.default_rng([self.seed, len(thetas)])
-        gp = PolicyGP(low, high).fit(thetas, means, gp_sems, rng)
+        gp = PolicyGP(low, high).fit(thetas, means, sems, rng)
         gp_means = gp.predict(thetas)[0]
         b = incumbent_index(gp_means, means, sems, cfg.tr_z)
         incumbent = thetas[b]
