@@ -121,6 +121,8 @@ class PolicyGP:
 
         ``safe`` = (floor, z) restricts the search to the safe set {theta : mean(theta) - z sd(theta) >= floor}
         (SafeOpt's, Sui et al. 2015: the posterior's lower bound above a floor); None when no candidate is safe.
+        The polish maximises the unconstrained EI from the best safe candidates, and a polished
+        point outside the safe set is refused (then the best safe random candidate is the answer).
         """
         low, high = box if box is not None else (self.low, self.high)
         cands = low + (high - low) * rng.random((n_random, low.size))

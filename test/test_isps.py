@@ -243,10 +243,11 @@ def test_improved_needs_a_fraction_of_the_gap_to_the_return_bound(monkeypatch, t
     assert learner.improved(TrialMemory(testbed, 5)) == improved
 
 
-def test_gp_safe_fraction_is_validated():
-    for bad in (-0.1, float("nan")):
-        with pytest.raises(ValueError, match="gp_safe_fraction"):
-            make_config("isps", gp_safe_fraction=bad)
+def test_gp_safe_fraction_and_explore_ei_are_validated():
+    for name in ("gp_safe_fraction", "explore_ei"):
+        for bad in (-0.1, float("nan"), float("inf")):
+            with pytest.raises(ValueError, match=name):
+                make_config("isps", **{name: bad})
 
 
 def test_improve_fraction_is_validated():
@@ -411,10 +412,15 @@ def test_global_step_searches_the_safe_set_relative_to_the_first_policy(monkeypa
     floor, z = seen["safe"]
     assert z == cfg.tr_z and floor == pytest.approx(seen["floor"], rel=1e-12)
     assert floor < float(np.mean(mem.returns()[:10]))  # below the first policy's own mean: the start is safe
-    # the step it takes is inside the safe set; with nothing safe there is no expected improvement
+    # with nothing safe there is no global step, not even a pending replication: the local step is taken
     monkeypatch.setattr(PolicyGP, "maximise_ei", lambda gp, rng, **kw: None)
     theta, predicted, ei, rep = learner._global_step(mem)
-    assert ei == 0.0 and rep is None
+    assert theta is None and ei == 0.0 and rep is None
+    stalled = TrustRegionISPSLearner(TB.policy, dataclasses.replace(cfg, explore_below=1e9), np.random.default_rng(0))
+    stalled._replicate = True
+    p = stalled.propose(mem)
+    assert p.diagnostics["gp_safe_empty"] == 1.0 and p.diagnostics["global_step"] == 0.0
+    assert stalled._replicate  # it waits for the next global step
 
 
 def test_safe_global_step_lies_in_the_safe_set():

@@ -112,9 +112,11 @@ bound, mean - ``tr_z`` sd, is at least the same bound at the first policy minus
 ``gp_safe_fraction`` (a half) of the first policy's GP mean's distance to the return's upper
 bound.  A good start (acrobot's -80) thus explores only where the GP's lower bound is at most
 40 below its lower bound at the start, while a failing one (cartpole's -380) has a floor near
--570, which bounds little.  The first policy itself is always in the safe set.  Where no
+-570, which bounds little.  The first policy itself is always in the safe set, but the step
+searches random points of the region around the incumbent, so it can find none.  Where no
 upper bound is known (``gym:<id>``) there is no safe set; where nothing in the region is safe,
-the expected improvement is zero and the local step is taken.
+the local step is taken (diagnostic ``gp_safe_empty``), and a pending replication waits for
+the next global step.
 
 The final policy (:meth:`recommend`, what the run hands over) is never a global step: it
 is the local search's best lower bound.  The trust region's state is in every proposal's
@@ -199,8 +201,8 @@ class ISPSConfig(SearchConfig):
     #: step whose incumbent (the region's centre) has only one batch runs that policy again (noisy BO's
     #: replication: a lucky batch must be measured again before the search stays centred on it)
     gp_replicate: bool = True
-    #: a run that has not improved on its first policy re-opens the region to gp_region_max where it would
-    #: replicate (TuRBO's restart)
+    #: a run that has not improved on its first policy re-opens the region to gp_region_max once the smallest
+    #: region has failed twice more (where it would otherwise replicate: TuRBO's restart)
     gp_restart_unimproved: bool = True
     #: the global step searches only the safe set, where the GP's lower bound mean - tr_z sd is at least
     #: the GP's at the first policy minus this fraction of its distance to the return's upper bound
@@ -241,8 +243,10 @@ class ISPSConfig(SearchConfig):
             raise ValueError(f"gp_grow_z must be >= 0, got {self.gp_grow_z!r}")
         if not self.tr_z > 0:
             raise ValueError(f"tr_z must be > 0, got {self.tr_z!r}")
-        if not 0 <= self.gp_safe_fraction:
-            raise ValueError(f"gp_safe_fraction must be >= 0, got {self.gp_safe_fraction!r}")
+        if not 0 <= self.gp_safe_fraction < np.inf:
+            raise ValueError(f"gp_safe_fraction must be finite and >= 0, got {self.gp_safe_fraction!r}")
+        if not 0 <= self.explore_ei < np.inf:
+            raise ValueError(f"explore_ei must be finite and >= 0, got {self.explore_ei!r}")
         if not 0 <= self.improve_fraction < 1:
             raise ValueError(f"improve_fraction must lie in [0, 1), got {self.improve_fraction!r}")
 
@@ -433,9 +437,12 @@ class TrustRegionISPSLearner(Learner):
         harm_stop = 0 < self.config.explore_harm <= self.harm
         if not gain >= self.config.explore_below * se0 and memory.n_trials >= 2 and not harm_stop:
             theta, predicted, ei, rep = self._global_step(memory)
-            d.update({"gp_predicted": predicted, "gp_ei": ei, "improved": float(improved)})
+            d.update({"gp_predicted": predicted, "gp_ei": ei, "improved": float(improved),
+                      "gp_safe_empty": float(theta is None)})
             gated = self.gated(improved)
-            if (not gated and ei > 0) or (gated and ei >= self.config.explore_ei * se0):
+            if theta is None:  # nothing safe in the region: the local step
+                pass
+            elif (not gated and ei > 0) or (gated and ei >= self.config.explore_ei * se0):
                 _, means, sems = self.policy_means(memory)
                 b = int(np.argmax(means))
                 best, best_se = float(means[b]), float(sems[b])
@@ -540,7 +547,8 @@ class TrustRegionISPSLearner(Learner):
     def _global_step(self, memory: TrialMemory):
         """Largest expected improvement under a GP over the policies' mean returns, near the incumbent.
 
-        Returns the theta (n,), the GP's predicted mean return there, its expected
+        Returns the theta (n,) -- None when nothing in the region is safe (``gp_safe_fraction``)
+        -- the GP's predicted mean return there, its expected
         improvement over the best mean so far (return units), and -- when a replication is
         pending (``gp_replicate``) and the incumbent has only one batch -- the incumbent's
         theta (n,) and its GP mean, else None.
@@ -562,8 +570,8 @@ class TrustRegionISPSLearner(Learner):
             safe = (float(m0[0] - cfg.tr_z * s0[0] - cfg.gp_safe_fraction * max(bound - m0[0], 0.0)), cfg.tr_z)
         theta = gp.maximise_ei(rng, box=(np.maximum(low, incumbent - half), np.minimum(high, incumbent + half)),
                                safe=safe)
-        if theta is None:  # nothing safe in the region: no expected improvement (the local step is taken)
-            return np.array(incumbent), float(gp_means[b]), 0.0, None
+        if theta is None:  # nothing safe in the region: no step (a pending replication waits for the next one)
+            return None, float("nan"), 0.0, None
         rep = None
         if self._replicate and int(np.sum(np.all(thetas == incumbent, axis=1))) == 1:
             rep = (np.array(incumbent), float(gp_means[b]))
