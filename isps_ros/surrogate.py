@@ -108,7 +108,10 @@ class PolicyGP:
 
     def expected_improvement(self, theta: np.ndarray, xi: float = 0.01) -> np.ndarray:
         """Expected improvement over the best observed mean return (minus ``xi`` in standardised units), shape (K,)."""
-        m, s = self.predict(theta)
+        return self._ei(*self.predict(theta), xi)
+
+    def _ei(self, m: np.ndarray, s: np.ndarray, xi: float) -> np.ndarray:
+        """Expected improvement from the posterior mean ``m`` and standard deviation ``s`` (return units)."""
         m, s = (m - self.mu) / self.sd, s / self.sd
         imp = m - self.best - xi
         zz = imp / s
@@ -128,11 +131,9 @@ class PolicyGP:
         cands = low + (high - low) * rng.random((n_random, low.size))
 
         def value(x):
-            ei = self.expected_improvement(x, xi)
-            if safe is None:
-                return ei
             m, s = self.predict(x)
-            return np.where(m - safe[1] * s >= safe[0], ei, -np.inf)
+            ei = self._ei(m, s, xi)
+            return ei if safe is None else np.where(m - safe[1] * s >= safe[0], ei, -np.inf)
 
         ei = value(cands)
         if not np.any(np.isfinite(ei)):

@@ -438,11 +438,9 @@ class TrustRegionISPSLearner(Learner):
         if not gain >= self.config.explore_below * se0 and memory.n_trials >= 2 and not harm_stop:
             theta, predicted, ei, rep = self._global_step(memory)
             d.update({"gp_predicted": predicted, "gp_ei": ei, "improved": float(improved),
-                      "gp_safe_empty": float(theta is None)})
+                      "gp_safe_empty": float(theta is None)})  # nothing safe in the region: the local step
             gated = self.gated(improved)
-            if theta is None:  # nothing safe in the region: the local step
-                pass
-            elif (not gated and ei > 0) or (gated and ei >= self.config.explore_ei * se0):
+            if theta is not None and ((not gated and ei > 0) or (gated and ei >= self.config.explore_ei * se0)):
                 _, means, sems = self.policy_means(memory)
                 b = int(np.argmax(means))
                 best, best_se = float(means[b]), float(sems[b])
