@@ -139,10 +139,10 @@ class PolicyGP:
         if not np.any(np.isfinite(ei)):
             return None
         best_x, best_v = cands[int(np.argmax(ei))], float(np.max(ei))
-        for x0 in cands[np.argsort(-ei)[:n_polish]]:
-            if not np.isfinite(value(x0[None])[0]):
+        for i in np.argsort(-ei)[:n_polish]:
+            if not np.isfinite(ei[i]):  # outside the safe set
                 continue
-            r = optimize.minimize(lambda x: -float(self.expected_improvement(x[None], xi)[0]), x0,
+            r = optimize.minimize(lambda x: -float(self.expected_improvement(x[None], xi)[0]), cands[i],
                                   method="L-BFGS-B", bounds=list(zip(low, high)))
             x = np.clip(r.x, low, high)
             v = float(value(x[None])[0])

@@ -529,16 +529,18 @@ class TrustRegionISPSLearner(Learner):
         if means[hit[0]] < means[0] - cfg.tr_z * np.hypot(sems[hit[0]], sems[0]):
             self.harm += 1
         beat = means[hit[0]] - best_before
-        grow_z = cfg.gp_grow_z if self.gated(self.improved(memory)) else 0.0
+        improved = self.improved(memory)
+        grow_z = cfg.gp_grow_z if self.gated(improved) else 0.0
         if beat > grow_z * np.hypot(sems[hit[0]], best_se):
             self.region, self._failures = min(2 * self.region, cfg.gp_region_max), 0
         elif beat <= 0:  # (a beat within the noise is neither a success nor a failure)
             self._failures += 1
             if self._failures >= 2:
-                if self.region <= cfg.gp_region_min and cfg.gp_restart_unimproved and not self.improved(memory):
+                smallest = self.region <= cfg.gp_region_min
+                if smallest and cfg.gp_restart_unimproved and not improved:
                     self.region, self._failures = cfg.gp_region_max, 0  # TuRBO's restart, for a run still at its start
                     return
-                if self.region <= cfg.gp_region_min and cfg.gp_replicate:
+                if smallest and cfg.gp_replicate:
                     self._replicate = True
                 self.region, self._failures = max(self.region / 2, cfg.gp_region_min), 0
 
