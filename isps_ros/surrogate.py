@@ -11,10 +11,7 @@ floored at each policy's own standard error of the mean (heteroscedastic: a poli
 with more trials is trusted more).  Hyperparameters maximise the log marginal
 likelihood (L-BFGS-B from the default and from random starts).  Expected improvement
 (Jones et al. 1998) is maximised over random points of the box, the best polished by
-L-BFGS-B.  Where the return has a known upper bound (``cap``; 0 for the paper's testbeds,
-whose rewards are costs), the improvement counted is the improvement below it,
-E[min(max(f - best, 0), cap - best)], and the mean predicted is E[min(f, cap)]: a
-posterior that puts mass above a return no policy can reach must not buy exploration with it.
+L-BFGS-B.
 
 This module never imports rclpy.
 """
@@ -45,12 +42,6 @@ def search_box(box_scale: float, testbed: str | None, theta0: np.ndarray) -> tup
     return theta0 - half, theta0 + half
 
 
-def _excess(m: np.ndarray, s: np.ndarray, c: float) -> np.ndarray:
-    """E[max(f - c, 0)] for f ~ N(m, s^2) (elementwise; Jones et al. 1998's expected improvement over c)."""
-    zz = (m - c) / s
-    return (m - c) * norm.cdf(zz) + s * norm.pdf(zz)
-
-
 def matern52(a: np.ndarray, b: np.ndarray, lengths: np.ndarray) -> np.ndarray:
     """k(a, b) / signal variance for inputs of shapes (P, n) and (Q, n); shape (P, Q)."""
     d = np.sqrt(np.maximum(np.sum(((a[:, None, :] - b[None, :, :]) / lengths) ** 2, axis=-1), 0.0))
@@ -64,17 +55,11 @@ class PolicyGP:
     ----------
     low, high : ndarray, shape (n,)
         The box.
-    cap : float or None
-        A known upper bound on the mean return (return units), or None: the expected
-        improvement counts no improvement above it, and :meth:`capped_mean` is E[min(f, cap)].
     """
 
-    def __init__(self, low: np.ndarray, high: np.ndarray, cap: float | None = None):
+    def __init__(self, low: np.ndarray, high: np.ndarray):
         self.low = np.asarray(low, dtype=float)
         self.high = np.asarray(high, dtype=float)
-        if cap is not None and not np.isfinite(cap):
-            raise ValueError(f"cap must be finite or None, got {cap!r}")
-        self.cap = None if cap is None else float(cap)
 
     def _unit(self, theta: np.ndarray) -> np.ndarray:
         return (np.atleast_2d(theta) - self.low) / (self.high - self.low)
@@ -121,31 +106,16 @@ class PolicyGP:
         var = np.maximum(self.signal - np.sum(ks * v.T, axis=1), 1e-12)
         return self.mu + self.sd * mean, self.sd * np.sqrt(var)
 
-    def capped_mean(self, m: np.ndarray, s: np.ndarray) -> np.ndarray:
-        """E[min(f, cap)] for the posterior mean ``m`` and standard deviation ``s`` of :meth:`predict` (return
-        units, any shape); ``m`` itself without a cap."""
-        if self.cap is None:
-            return m
-        return m - self.sd * _excess((m - self.mu) / self.sd, s / self.sd, (self.cap - self.mu) / self.sd)
-
     def expected_improvement(self, theta: np.ndarray, xi: float = 0.01) -> np.ndarray:
-        """Expected improvement over the best observed mean return (minus ``xi`` in standardised units), shape (K,).
-
-        With a ``cap``: E[min(max(f - c, 0), cap - c)], c = best + xi (0 where c >= cap).
-        """
+        """Expected improvement over the best observed mean return (minus ``xi`` in standardised units), shape (K,)."""
         return self._ei(*self.predict(theta), xi)
 
     def _ei(self, m: np.ndarray, s: np.ndarray, xi: float) -> np.ndarray:
         """Expected improvement from the posterior mean ``m`` and standard deviation ``s`` (return units)."""
         m, s = (m - self.mu) / self.sd, s / self.sd
-        c = self.best + xi
-        ei = _excess(m, s, c)
-        if self.cap is None:
-            return ei
-        cap = (self.cap - self.mu) / self.sd
-        if cap <= c:
-            return np.zeros_like(ei)
-        return np.maximum(ei - _excess(m, s, cap), 0.0)  # the part of the improvement that lies below the cap
+        imp = m - self.best - xi
+        zz = imp / s
+        return imp * norm.cdf(zz) + s * norm.pdf(zz)
 
     def maximise_ei(self, rng: np.random.Generator, n_random: int = 2000, n_polish: int = 3, xi: float = 0.01,
                     box: tuple[np.ndarray, np.ndarray] | None = None,

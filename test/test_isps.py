@@ -505,34 +505,6 @@ def test_safe_ei_maximum_keeps_the_posterior_lower_bound_above_the_floor():
     assert gp.maximise_ei(np.random.default_rng(2), safe=(1.0, 2.0)) is None  # nothing is that good: no step
 
 
-def test_capped_ei_and_mean_match_monte_carlo_and_vanish_at_the_bound():
-    # a known upper bound on the return (0): EI counts only the improvement below it, E[min(max(f - c, 0), cap - c)],
-    # and the prediction is E[min(f, cap)]; checked against draws from the posterior
-    rng = np.random.default_rng(3)
-    low, high = np.zeros(2), np.ones(2)
-    X = rng.random((15, 2))
-    y = -5.0 * np.sum((X - 0.6) ** 2, axis=1) - 0.2
-    t = np.array([[0.5, 0.5], [0.6, 0.6], [0.95, 0.95], [1.0, 0.0]])
-    free = PolicyGP(low, high).fit(X, y, np.full(15, 0.05), np.random.default_rng(1))
-    for cap in (0.0, -0.1):
-        gp = PolicyGP(low, high, cap=cap).fit(X, y, np.full(15, 0.05), np.random.default_rng(1))
-        m, s = gp.predict(t)
-        np.testing.assert_array_equal(m, free.predict(t)[0])  # the cap changes no posterior
-        f = m[:, None] + s[:, None] * np.random.default_rng(4).standard_normal((t.shape[0], 400_000))
-        c = gp.mu + gp.sd * (gp.best + 0.01)
-        ei = gp.sd * gp.expected_improvement(t)
-        mc = np.minimum(np.maximum(f - c, 0.0), cap - c).mean(axis=1)
-        np.testing.assert_allclose(ei, mc, rtol=0.02, atol=1e-4 * np.max(mc))
-        assert np.all(ei <= gp.sd * free.expected_improvement(t) + 1e-15) and ei[1] < cap - c
-        np.testing.assert_allclose(gp.capped_mean(m, s), np.minimum(f, cap).mean(axis=1), atol=3e-3 * np.max(s))
-        assert np.all(gp.capped_mean(m, s) <= np.minimum(m, cap))
-    at_bound = PolicyGP(low, high, cap=float(np.max(y))).fit(X, y, np.full(15, 0.05), np.random.default_rng(1))
-    assert np.all(at_bound.expected_improvement(rng.random((100, 2))) == 0.0)  # the best is at the bound
-    np.testing.assert_array_equal(free.capped_mean(*free.predict(t)), free.predict(t)[0])  # no cap, no change
-    with pytest.raises(ValueError, match="cap"):
-        PolicyGP(low, high, cap=float("inf"))
-
-
 def test_global_step_is_centred_on_the_best_gp_mean_capped_by_the_policys_own_data():
     # the LQR case of docs/results.md: a GP that smooths over a noisy unstable gain's batch
     predicted = np.array([-1.0, -0.13, -0.5])

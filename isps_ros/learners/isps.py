@@ -208,9 +208,6 @@ class ISPSConfig(SearchConfig):
     #: the GP's at the first policy minus this fraction of its distance to the return's upper bound
     #: (SafeOpt; 0: no safe set, nor where no bound is known)
     gp_safe_fraction: float = 0.5
-    #: the global step knows the return's upper bound (Testbed.return_upper_bound; none known: no effect): its
-    #: expected improvement counts no improvement above the bound, and its prediction is E[min(f, bound)]
-    gp_cap: bool = False
 
     #: step direction in the trust region: "natural" (F^-1 g, F the trajectory Fisher information at the
     #: ascent's start; first trial step on the KL boundary) or "gradient" (steepest ascent in parameter units)
@@ -561,13 +558,13 @@ class TrustRegionISPSLearner(Learner):
         low, high = search_box(cfg.box_scale, memory.testbed, thetas[0])
         low, high = np.minimum(low, thetas.min(axis=0)), np.maximum(high, thetas.max(axis=0))
         rng = np.random.default_rng([self.seed, len(thetas)])
-        bound = return_upper_bound(memory.testbed)
-        gp = PolicyGP(low, high, cap=bound if cfg.gp_cap else None).fit(thetas, means, sems, rng)
-        gp_means, gp_sds = gp.predict(thetas)
+        gp = PolicyGP(low, high).fit(thetas, means, sems, rng)
+        gp_means = gp.predict(thetas)[0]
         b = incumbent_index(gp_means, means, sems, cfg.tr_z)
         incumbent = thetas[b]
         half = 0.5 * self.region * (high - low)
         safe = None
+        bound = return_upper_bound(memory.testbed)
         if cfg.gp_safe_fraction and bound is not None:
             m0, s0 = gp.predict(thetas[0])
             safe = (float(m0[0] - cfg.tr_z * s0[0] - cfg.gp_safe_fraction * max(bound - m0[0], 0.0)), cfg.tr_z)
@@ -577,9 +574,8 @@ class TrustRegionISPSLearner(Learner):
             return None, float("nan"), 0.0, None
         rep = None
         if self._replicate and int(np.sum(np.all(thetas == incumbent, axis=1))) == 1:
-            rep = (np.array(incumbent), float(gp.capped_mean(gp_means[b], gp_sds[b])))
-        m, s = gp.predict(theta)
-        return theta, float(gp.capped_mean(m, s)[0]), float(gp.sd * gp.expected_improvement(theta[None])[0]), rep
+            rep = (np.array(incumbent), float(gp_means[b]))
+        return theta, float(gp.predict(theta)[0][0]), float(gp.sd * gp.expected_improvement(theta[None])[0]), rep
 
 
 def incumbent_index(predicted: np.ndarray, means: np.ndarray, sems: np.ndarray, z: float) -> int:
