@@ -13,6 +13,12 @@ policies run at iterations 16-20.
 
     python bench/isps_paired.py --base runs/old_isps5 runs/fresh_s5 --variant runs/v_sepd runs/fresh_sepd
     python bench/isps_paired.py --base runs/v_harm0 runs/base69 --variant runs/v_seimp --seed 2 3 4 5 6 7 8 9
+    python bench/isps_paired.py --base runs/base13 --variant runs/v_cap --fresh 500 [--policy 2 4 6 8 9]
+
+With ``--fresh N`` (not LQR) each paired run of both sets is also checked on fresh trials, as
+``bench/isps_targets.py --fresh`` does (N of the initial policy, N/5 of each of the last 5
+policies, the same generator per run): the fresh mean of the last 5 policies, paired, and
+how many runs end below their start beyond 2 standard errors.
 """
 from __future__ import annotations
 
@@ -26,18 +32,27 @@ import numpy as np
 from isps_ros import experiment as ex
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from isps_targets import mean_se, value  # noqa: E402
+from isps_targets import fresh_check, mean_se, value  # noqa: E402
 
 BUDGETS = {"lqr": (200, 500), "cartpole": (100, 250, 500), "mountain_car": (100, 250, 500),
            "acrobot": (100, 250, 500)}
 
 
-def runs(dirs: list[str], testbed: str, seeds: list[int] | None = None) -> dict[str, list[dict]]:
-    """File name -> rows of every ``isps`` run of ``testbed`` in ``dirs`` (later directories win), of ``seeds`` only if given."""
+def run_key(name: str) -> tuple[int, int]:
+    """(initial policy, learner seed) of a run's file name ``<testbed>__isps__p<K>__s<seed>.csv``."""
+    stem = Path(name).stem
+    return int(stem.rsplit("__p", 1)[1].split("__s")[0]), int(stem.rsplit("__s", 1)[1])
+
+
+def runs(dirs: list[str], testbed: str, seeds: list[int] | None = None,
+         policies: list[int] | None = None) -> dict[str, list[dict]]:
+    """File name -> rows of every ``isps`` run of ``testbed`` in ``dirs`` (later directories win), of ``seeds``
+    and initial ``policies`` only if given."""
     out = {}
     for d in dirs:
         for p in sorted(Path(d).glob(f"{testbed}__isps__p*__s*.csv")):
-            if seeds is None or int(p.stem.rsplit("__s", 1)[1]) in seeds:
+            policy, seed = run_key(p.name)
+            if (seeds is None or seed in seeds) and (policies is None or policy in policies):
                 out[p.name] = ex.read_run(p)[0]
     return out
 
@@ -59,9 +74,12 @@ def main(argv=None) -> None:
     ap.add_argument("--base", nargs="+", required=True)
     ap.add_argument("--variant", nargs="+", required=True)
     ap.add_argument("--seed", type=int, nargs="+", help="only the runs of these learner seeds (default all)")
+    ap.add_argument("--policy", type=int, nargs="+", help="only the runs from these pool policies (default all)")
+    ap.add_argument("--fresh", type=int, default=0,
+                    help="also check every paired run (not LQR) on this many fresh trials of its start (0: no)")
     args = ap.parse_args(argv)
     for tb, budgets in BUDGETS.items():
-        base, var = runs(args.base, tb, args.seed), runs(args.variant, tb, args.seed)
+        base, var = runs(args.base, tb, args.seed, args.policy), runs(args.variant, tb, args.seed, args.policy)
         names = sorted(set(base) & set(var))
         if not names:
             continue
@@ -84,6 +102,25 @@ def main(argv=None) -> None:
                 line += (f"; iterations 16-20: {gp.mean():.0%} GP steps, closed form {u[gp].mean():.4g} (GP) "
                          f"vs {u[~gp].mean():.4g} (local)")
             print(line)
+        if args.fresh and tb != "lqr":
+            print_fresh(tb, names, base, var, args.fresh)
+
+
+def print_fresh(tb: str, names: list[str], base: dict, var: dict, n: int) -> None:
+    """The paired fresh-trial check of ``--fresh``: (start, end, end - start, its s.e.) per run of each set."""
+    checks = {label: [fresh_check(tb, sets[name], n, run_key(name)) for name in names]
+              for label, sets in (("base", base), ("variant", var))}
+    ends = {label: np.array([c[1] for c in cs]) for label, cs in checks.items()}
+    d = ends["variant"] - ends["base"]
+    print(f"{tb} on fresh trials ({n} of the start, {n // 5} of each of the last 5 policies): last 5 policies base "
+          f"{ends['base'].mean():.4g}, variant {ends['variant'].mean():.4g}, variant - base {d.mean():+.4g} ± "
+          f"{mean_se(d)[1]:.3g}")
+    for label, cs in checks.items():
+        gain = np.array([c[2] for c in cs])
+        below = [f"{name.split('__', 2)[2][:-4]} {c[2]:+.3g} ± {c[3]:.2g}" for name, c in zip(names, cs)
+                 if c[2] < -2 * c[3]]
+        print(f"{tb} {label}: last 5 - start {gain.mean():+.4g} ± {mean_se(gain)[1]:.3g}, below the start in "
+              f"{int(np.sum(gain < 0))}/{gain.size}, beyond 2 s.e. in {len(below)}" + (": " + "; ".join(below) if below else ""))
 
 
 if __name__ == "__main__":
