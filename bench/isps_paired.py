@@ -112,15 +112,16 @@ def print_fresh(tb: str, names: list[str], base: dict, var: dict, n: int) -> Non
               for label, sets in (("base", base), ("variant", var))}
     ends = {label: np.array([c[1] for c in cs]) for label, cs in checks.items()}
     d = ends["variant"] - ends["base"]
-    print(f"{tb} on fresh trials ({n} of the start, {n // WINDOW} of each of the last {WINDOW} policies): last {WINDOW} policies base "
-          f"{ends['base'].mean():.4g}, variant {ends['variant'].mean():.4g}, variant - base {d.mean():+.4g} ± "
-          f"{mean_se(d)[1]:.3g}")
+    print(f"{tb} on fresh trials ({n} of the start, {n // WINDOW} of each of the last {WINDOW} policies): "
+          f"last {WINDOW} policies base {ends['base'].mean():.4g}, variant {ends['variant'].mean():.4g}, "
+          f"variant - base {d.mean():+.4g} ± {mean_se(d)[1]:.3g}")
     for label, cs in checks.items():
         gain = np.array([c[2] for c in cs])
         below = [f"{name.split('__', 2)[2][:-4]} {c[2]:+.3g} ± {c[3]:.2g}" for name, c in zip(names, cs)
                  if c[2] < -2 * c[3]]
-        print(f"{tb} {label}: last {WINDOW} - start {gain.mean():+.4g} ± {mean_se(gain)[1]:.3g}, below the start in "
-              f"{int(np.sum(gain < 0))}/{gain.size}, beyond 2 s.e. in {len(below)}" + (": " + "; ".join(below) if below else ""))
+        print(f"{tb} {label}: last {WINDOW} - start {gain.mean():+.4g} ± {mean_se(gain)[1]:.3g}, below the start "
+              f"in {int(np.sum(gain < 0))}/{gain.size}, beyond 2 s.e. in {len(below)}"
+              + (": " + "; ".join(below) if below else ""))
 
 
 if __name__ == "__main__":
