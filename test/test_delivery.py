@@ -72,6 +72,18 @@ def _sim(k, env, tmp_path, **extra):
     return Node("lqr_sim", params, env, tmp_path / f"sim{k}.log", node_name=f"sim{k}")
 
 
+def _delivery_report(k, led, sim_text, learner_logs) -> str:
+    """What a post-mortem of simulator ``k``'s unacknowledged trials needs (the CI log keeps only the
+    assertion): its ledger's counts, which learner heard its trials (DEBUG ``accepted trial`` lines
+    and resends acknowledged again), and the tail of its own log."""
+    heard = [(t.count(f"accepted trial sim{k}/"), t.count(f"trial sim{k}/")) for t in learner_logs]
+    first = led["unacknowledged"][:8]
+    return (f"sim{k}: {len(led['unacknowledged'])} unacknowledged (first {first}); ledger sent {len(led['sent'])}, "
+            f"resent {len(led['resent'])}, ack {len(led['ack'])}\n"
+            f"per learner (accepted sim{k} trials, lines naming sim{k} trials): {heard}\n"
+            f"sim{k} log tail:\n{sim_text[-2500:]}")
+
+
 @pytest.mark.parametrize("commit_interval,kill_after", [(0.0, [4, 9, 8]), (0.05, [7])],
                          ids=["fsync-per-trial", "group-commit"])
 def test_learner_kill_9_at_several_points_loses_and_doubles_nothing(tmp_path, env, commit_interval, kill_after):
@@ -134,7 +146,7 @@ def test_learner_kill_9_at_several_points_loses_and_doubles_nothing(tmp_path, en
         led = read_ledger(tmp_path / f"sim{k}.ledger")
         sent += led["sent"]
         resent += led["resent"]
-        assert not led["unacknowledged"], led["unacknowledged"]
+        assert not led["unacknowledged"], _delivery_report(k, led, sim_out[k - 1], logs)
         for line in (tmp_path / f"sim{k}.ledger").read_text().splitlines():
             if line.startswith("ack "):
                 _, tid, verdict = line.split()
