@@ -273,9 +273,6 @@ class ReturnEstimator:
         #: number of thetas at which only the (cheap) ESS was computed
         self.ess_checks = 0
         self._g_buf = None  # see _score_buffer
-        #: the reference of paired standard errors (:meth:`pair_se_with`): mean-1 trajectory (N,) and
-        #: prefix (T, N) weights at theta_0, or None (unpaired)
-        self._se_ref: tuple[np.ndarray, np.ndarray] | None = None
         self.refresh()
 
     def refresh(self) -> "ReturnEstimator":
@@ -292,7 +289,6 @@ class ReturnEstimator:
         self._returns = rewards.sum(axis=1)
         self._within_sq = _within_policy_squared_deviations(self._returns, arr.policy_index)
         self._noise_basis = None  # per-decision ESS's noise covariance, derived on first use
-        self._se_ref = None  # weights over the old memory
         step_of_reward = np.minimum(np.arange(L), T - 1)
         # per-decision: sum rewards into their prefix step (rewards past T fold into step T-1)
         self._step_rewards = np.zeros((N, T))
@@ -340,32 +336,6 @@ class ReturnEstimator:
         lp = _prefix_sum(self._step_log_prob_tm(batch), axis=1)
         lp -= self._log_q_prefix_tm
         return lp
-
-    def pair_se_with(self, theta0: np.ndarray | None) -> None:
-        """Make :attr:`Estimate.se` paired: that of U_hat(theta) - U_hat(theta0) on the same trials.
-
-        The delta-method influence of trial i on the difference is the difference of its
-        influences, w~_i(theta) (R_i - U(theta)) - w~_i(theta0) (R_i - U(theta0)) (per step for
-        the per-decision form), and the noise floor's weights are w~(theta) - w~(theta0) (see
-        :attr:`Estimate.se`).  The common noise of the two estimates cancels: near theta0 the
-        paired se is proportional to the distance, and it is 0 at theta0 itself; for policies
-        whose weights do not overlap it approaches sqrt(se(theta)^2 + se(theta0)^2).
-        ``None`` goes back to unpaired standard errors; :meth:`refresh` does too.
-        :meth:`rank_past_policies` is always unpaired.
-
-        Parameters
-        ----------
-        theta0 : ndarray, shape (n,), or None
-        """
-        if theta0 is None:
-            self._se_ref = None
-            return
-        batch, _ = as_theta_batch(theta0, self.policy.n_params)
-        if batch.shape[0] != 1:
-            raise ValueError(f"pair_se_with takes one theta, got shape {np.shape(theta0)}")
-        log_w_prefix = self._log_w_tm(batch)  # (1, T, N)
-        self._se_ref = (normalized_weights(log_w_prefix[:, -1, :], axis=-1)[0],
-                        normalized_weights(log_w_prefix, axis=-1)[0])
 
     def rank_past_policies(self) -> Estimate:
         """ESS and the baseline-free trajectory WIS estimate at every past policy, shape (J,).
@@ -451,9 +421,9 @@ class ReturnEstimator:
         ess = np.exp(log_ess(log_w))
         w_traj = normalized_weights(log_w, axis=-1)
         if self.se_form == "per_decision":
-            se = self._standard_error_per_decision(w_traj, normalized_weights(log_w_prefix, axis=-1), self._se_ref)
+            se = self._standard_error_per_decision(w_traj, normalized_weights(log_w_prefix, axis=-1))
         else:
-            se = self._standard_error(w_traj, None if self._se_ref is None else self._se_ref[0])
+            se = self._standard_error(w_traj)
         N = log_w.shape[1]
         if cfg.estimate == "trajectory":
             w = _weights(log_w, cfg.weighting)  # (K, N)
@@ -493,50 +463,27 @@ class ReturnEstimator:
             u = np.clip(u, self._step_min, self._step_max)
         return Estimate(u.sum(axis=1), ess, plain, se)
 
-    def _standard_error(self, w: np.ndarray, w0: np.ndarray | None = None) -> np.ndarray:
-        """:attr:`Estimate.se` for mean-1 trajectory weights w~ of shape (K, N); shape (K,).
-
-        With ``w0`` (N,), the mean-1 weights at a reference theta0, the paired one (:meth:`pair_se_with`).
-        """
+    def _standard_error(self, w: np.ndarray) -> np.ndarray:
+        """:attr:`Estimate.se` for mean-1 trajectory weights w~ of shape (K, N); shape (K,)."""
         N = w.shape[-1]
-        R = self._returns
-        u = w @ R / N
-        if w0 is None:
-            delta = np.sqrt(np.einsum("kn,kn->k", w * w, (R - u[:, None]) ** 2)) / N
-            ess = np.sum(w, axis=-1) ** 2 / np.sum(w * w, axis=-1)
-        else:
-            e = w * (R - u[:, None]) - w0 * (R - w0 @ R / N)
-            delta = np.sqrt(np.einsum("kn,kn->k", e, e)) / N
-            dw = w - w0
-            ess = N * N / np.maximum(np.einsum("kn,kn->k", dw, dw), 1e-300)  # of the weights' difference
-            w = 0.5 * (w + w0)  # the per-trial noise s^2 at both ends
+        u = w @ self._returns / N
+        delta = np.sqrt(np.einsum("kn,kn->k", w * w, (self._returns - u[:, None]) ** 2)) / N
+        ess = np.sum(w, axis=-1) ** 2 / np.sum(w * w, axis=-1)
         noise = np.sqrt(np.maximum(w @ self._within_sq / N, 0.0) / ess)
         return np.maximum(delta, noise)
 
-    def _standard_error_per_decision(self, w: np.ndarray, w_prefix: np.ndarray,
-                                     ref: tuple[np.ndarray, np.ndarray] | None = None) -> np.ndarray:
-        """:attr:`Estimate.se` of the per-decision form; w (K, N) trajectory, w_prefix (K, T, N) prefix weights (mean 1).
-
-        With ``ref``, the mean-1 trajectory (N,) and prefix (T, N) weights at a reference theta0,
-        the paired one (:meth:`pair_se_with`).
-        """
+    def _standard_error_per_decision(self, w: np.ndarray, w_prefix: np.ndarray) -> np.ndarray:
+        """:attr:`Estimate.se` of the per-decision form; w (K, N) trajectory, w_prefix (K, T, N) prefix weights (mean 1)."""
         N = w.shape[-1]
         h = self._step_rewards_tm  # (T, N)
         mu = np.einsum("ktn,tn->kt", w_prefix, h) / N
         e = np.einsum("ktn,tn->kn", w_prefix, h) - np.einsum("ktn,kt->kn", w_prefix, mu)
-        dw_prefix = w_prefix
-        if ref is not None:
-            w0, w0_prefix = ref
-            mu0 = np.einsum("tn,tn->t", w0_prefix, h) / N
-            e = e - (np.einsum("tn,tn->n", w0_prefix, h) - np.einsum("tn,t->n", w0_prefix, mu0))
-            dw_prefix = w_prefix - w0_prefix
-            w = 0.5 * (w + w0)
         delta = np.sqrt(np.einsum("kn,kn->k", e, e)) / N
         B, total = self._noise_covariance_factor()
         s2 = np.maximum(w @ self._within_sq / N, 0.0)
         if total <= 0.0:  # no within-policy noise (single-trial policies, noise-free returns): s2 is 0 too
             return delta
-        Bw = np.einsum("rt,ktn->krn", B, dw_prefix)  # (paired: the prefix weights' difference)
+        Bw = np.einsum("rt,ktn->krn", B, w_prefix)
         ess_pd = N * N * total / np.maximum(np.einsum("krn,krn->k", Bw, Bw), 1e-300)
         return np.maximum(delta, np.sqrt(s2 / ess_pd))
 

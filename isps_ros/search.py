@@ -198,9 +198,6 @@ class ESSSearch:
     def prepare(self, est: ReturnEstimator) -> None:
         """Called once per search with the refreshed estimator (hook for subclasses)."""
 
-    def begin_ascent(self, est: ReturnEstimator, theta: np.ndarray) -> None:
-        """Called before each ascent, ahead of the evaluation of its start ``theta`` (hook for subclasses)."""
-
     def admissible(self, est: ReturnEstimator, theta: np.ndarray, thr: float) -> bool:
         """May the ascent step to ``theta``?  Ours: ESS(theta) >= thr (the ESS search region)."""
         return thr <= 0 or float(est.ess(theta)) >= thr
@@ -247,7 +244,6 @@ class ESSSearch:
         total_rej = 0
         for c in feasible[: cfg.n_starts]:
             tried += 1
-            self.begin_ascent(est, cands[c])
             start = est.evaluate(cands[c])
             u0 = float(self.objective(start)[0])
             theta, u, ess, inner, reason, rej, path = self._ascend(est, cands[c], u0, start.ess[0], thr, evals0)

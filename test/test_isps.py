@@ -138,66 +138,6 @@ def test_per_decision_standard_error_is_tighter_than_the_trajectory_one_and_stil
     assert np.std(us) < np.mean(se_pd) < 0.9 * np.mean(se_traj)
 
 
-def test_paired_standard_error_against_brute_force_and_zero_at_its_reference():
-    # trajectory form: influences w~(theta)(R - U) - w~(theta0)(R - U0); noise floor s_bar^2 sum (w~ - w~0)^2 / N^2
-    mem = memory_from([(0.0, 0.0), (1.0, -0.5)], 30, np.random.default_rng(1))
-    est = ReturnEstimator(POLICY, mem, EstimatorConfig(estimate="trajectory", baseline_depth=0))
-    theta0, theta = np.array([0.2, -0.1]), np.array([0.5, -0.2])
-    unpaired = est.evaluate(theta).se[0]
-    est.pair_se_with(theta0)
-
-    def mean1(th):
-        lw = est.log_weights(th)
-        w = np.exp(lw - lw.max())
-        return w / w.mean()
-
-    w, w0, R = mean1(theta), mean1(theta0), mem.returns()
-    N = R.size
-    e = w * (R - np.mean(w * R)) - w0 * (R - np.mean(w0 * R))
-    delta = np.sqrt(np.sum(e**2)) / N
-    idx = mem.arrays().policy_index
-    d2 = np.zeros(N)
-    for j in np.unique(idx):
-        r = R[idx == j]
-        d2[idx == j] = r.size / (r.size - 1) * (r - r.mean()) ** 2
-    noise = np.sqrt(np.mean(0.5 * (w + w0) * d2) * np.sum((w - w0) ** 2)) / N
-    got = est.evaluate(np.stack([theta, theta0]))
-    assert got.se[0] == pytest.approx(max(delta, noise), rel=1e-10)
-    assert got.se[1] < 1e-12 * unpaired and 0 < got.se[0] < unpaired  # 0 up to rounding at theta0
-    assert got.u_hat[0] == est.evaluate(theta).u_hat[0]  # pairing changes the standard error only
-    est.pair_se_with(None)
-    assert est.evaluate(theta).se[0] == unpaired
-    est.pair_se_with(theta0)
-    est.refresh()  # a new memory: unpaired again
-    assert est.evaluate(theta).se[0] == pytest.approx(unpaired, rel=1e-12)
-
-
-@pytest.mark.parametrize("se_form", ReturnEstimator.SE_FORMS)
-def test_paired_standard_error_covers_the_spread_of_the_difference_over_seeds(se_form):
-    # LQR, a small move from a policy in memory: over independent memories the spread of
-    # U_hat(theta) - U_hat(theta0) is about the paired s.e., far below the unpaired one
-    a, b = lqr_theta(-0.4, 0.3), lqr_theta(-0.5, 0.25)
-    theta0, theta = a, a + np.array([0.03, -0.02])
-    cfg = EstimatorConfig(baseline_depth=0)
-    diffs, paired, unpaired = [], [], []
-    for s in range(60):
-        est = ReturnEstimator(TB.policy, _lqr_memory([a, b], n=30, seed=s), cfg, se_form=se_form)
-        e = est.evaluate(np.stack([theta, theta0]))
-        diffs.append(e.u_hat[0] - e.u_hat[1])
-        unpaired.append(e.se[0])
-        est.pair_se_with(theta0)
-        paired.append(est.evaluate(theta).se[0])
-    ratio = np.std(diffs) / np.mean(paired)
-    assert 0.6 < ratio < 1.5, ratio
-    assert np.mean(paired) < 0.5 * np.mean(unpaired)
-
-
-def test_pair_se_with_takes_one_theta():
-    est = ReturnEstimator(TB.policy, _lqr_memory([THETA0]))
-    with pytest.raises(ValueError, match="one theta"):
-        est.pair_se_with(np.stack([THETA0, THETA0]))
-
-
 def test_per_decision_standard_error_survives_a_failing_divide_and_conquer_svd(monkeypatch):
     # LAPACK's gesdd does not converge on some finite matrices (the step rewards of 210 InvertedPendulum-v5
     # trials, bench/gym_learning.py); the noise basis then comes from gesvd, with the same standard error

@@ -214,10 +214,6 @@ class ISPSConfig(SearchConfig):
     tr_metric: str = "natural"
     #: stop an ascent once an accepted step reaches this fraction of the radius (one trust-region step per batch)
     tr_boundary: float = 0.25
-    #: the lower bound's se(theta) is paired: that of U_hat(theta) - U_hat(ascent's start) on the same trials
-    #: (ReturnEstimator.pair_se_with), so the objective is U_hat(start) + a lower bound on the improvement,
-    #: and the noise the two estimates share does not count; the explore_below test keeps the start's own se
-    se_paired: bool = False
 
     def __post_init__(self):
         super().__post_init__()
@@ -281,7 +277,6 @@ class PessimisticSearch(ESSSearch):
     def estimator(self, memory: TrialMemory) -> ReturnEstimator:
         est = super().estimator(memory)
         est.se_form = self.se_form
-        est.pair_se_with(None)  # rank_past_policies and the candidates' ranking: unpaired
         return est
 
     def objective(self, e: Estimate) -> np.ndarray:
@@ -330,11 +325,9 @@ class PessimisticSearch(ESSSearch):
                 return
             self._fisher = lambda g: linalg.cho_solve(c, g)
 
-    def begin_ascent(self, est, theta: np.ndarray) -> None:
-        """Centre the trust region on the ascent's start (and, with ``se_paired``, pair se with it)."""
+    def _ascend(self, est, theta, u, ess, thr, evals0):
         self.centre_at(est, theta)
-        if self.config.se_paired:
-            est.pair_se_with(theta)
+        return super()._ascend(est, theta, u, ess, thr, evals0)
 
 
 class TrustRegionISPSLearner(Learner):
@@ -433,7 +426,6 @@ class TrustRegionISPSLearner(Learner):
         improved = self._prepare_search(memory)
         result = self.last_result = self.search.search(memory)
         est = self.search._estimator
-        est.pair_se_with(None)  # the start's own standard error (se_paired: its paired one is 0)
         se0 = float(est.evaluate(result.path[0], baseline=False).se[0])  # se needs no baseline
         gain = float(result.objective - result.start_u_hat)
         d = result.diagnostics()
