@@ -556,11 +556,13 @@ def test_isps_leaves_a_failing_cartpole_start_once_a_few_steps_of_survival_are_n
     # (about -380); batches that fall a few steps later beat the first by 3.9 at 2.2 standard errors.
     # With significance alone that is "improved" at iteration 4, the EI gate then refuses the GP steps
     # and the run never leaves -371..-384; with the default fraction its GP steps find a balancing
-    # policy (mean above -300) by iteration 10
+    # policy (mean above -300): by iteration 10 on the machine of sessions 11-13, by iteration 13 on
+    # session 14's (AMD EPYC, no AVX-512: numpy's SIMD loops round differently, and a run is chaotic
+    # in its last bits), so the test allows 20 (without the fraction: still -374..-383 at 25 there)
     from isps_ros.experiment import run_metadata
 
     meta = run_metadata("cartpole", "isps", 0, 2, 50, 10)
-    reports = run_in_process("cartpole", "isps", theta0=meta["theta0"], iterations=12, trials_per_iteration=10,
+    reports = run_in_process("cartpole", "isps", theta0=meta["theta0"], iterations=20, trials_per_iteration=10,
                              seed=2, sim_seed=meta["sim_seed"], per_trial=False,
                              config=make_config("isps", trials_per_iteration=10, improve_fraction=improve_fraction))
     best = max(r.mean_return for r in reports)

@@ -81,11 +81,14 @@ def true_gradient(theta, h=1e-5):
 #: fraction of the gap U* - U(theta0) closed after 200 trials.  Measured over seeds 0-5
 #: (docs/learners.md): >= 0.98 for every name at seeds where it does not diverge, except
 #: ps at seed 2 (0.90) and ps+m at seed 1 (0.95).  The two variants with neither memory
-#: nor the ESS region (ps, ps+b) diverge at some seeds (ps: 0 and 1, ps+b: 1 and 3); they
-#: are checked at seeds 3 and 2 here (0.999, 0.982), and their divergence -- the paper's
-#: case for memory and ESS -- is its own test below.
+#: nor the ESS region (ps, ps+b) diverge at some seeds, and which seeds depends on the
+#: machine's floating point (sessions 1-13: ps at 0 and 1, ps+b at 1 and 3; session 14's
+#: AMD EPYC without AVX-512: ps at 0, and ps+b closes only 0.87 at seed 2), so they are
+#: checked over seeds 0-7, at least half of which must close the margin (session 14: 7 of 8
+#: each); their divergence -- the paper's case for memory and ESS -- is its own test below.
 MARGIN = {name: 0.9 for name in ALGORITHMS}
-SEED = {"ps": 3, "ps+b": 2}
+#: seeds of the two chaotic variants, and how many of them must close MARGIN
+CHAOTIC_SEEDS, MOSTLY = range(8), 4
 
 
 def test_all_names_are_registered():
@@ -94,11 +97,15 @@ def test_all_names_are_registered():
 
 @pytest.mark.parametrize("name", list(ALGORITHMS))
 def test_learner_improves_lqr_within_200_trials(name):
-    learner, mem, proposals = run(name, seed=SEED.get(name, 0))
-    assert mem.n_trials == 200
-    U = lqr_expected_return(final_theta(learner, proposals))
-    closed = (U - U0) / (U_OPT - U0)
-    assert closed >= MARGIN[name], f"{name}: U {U0:.3f} -> {U:.3f} closes {closed:.2f} of the gap"
+    closed = []
+    for seed in CHAOTIC_SEEDS if name in ("ps", "ps+b") else [0]:
+        learner, mem, proposals = run(name, seed=seed)
+        assert mem.n_trials == 200
+        U = lqr_expected_return(final_theta(learner, proposals))
+        closed.append((U - U0) / (U_OPT - U0))
+    need = MOSTLY if len(closed) > 1 else 1
+    assert sum(c >= MARGIN[name] for c in closed) >= need, (
+        f"{name}: from U {U0:.3f}, the fraction of the gap closed at seeds {[round(c, 3) for c in closed]}")
 
 
 def test_memory_or_the_ess_region_prevents_peshkin_shelton_divergence():

@@ -119,8 +119,10 @@ def test_offline_cli_learns_from_the_recorded_bags(capsys):
         assert cli_main(["offline", "--bag", str(BAGS / f"{tb}.mcap"), "--algorithm", final["algorithm"], "--json"]) == 0
         out = json.loads(capsys.readouterr().out)
         assert out["testbed"] == tb and out["trials"] == 15 == final["trials"]
-        # the bag's learner proposed exactly this after its last iteration
-        np.testing.assert_allclose(out["theta"], final["theta"], rtol=1e-9)  # incremental vs fresh cache
+        # the bag's learner proposed this after its last iteration (incremental vs fresh cache).  The bags
+        # were recorded on another machine, whose floating point differs from session 14's in the last
+        # bits (cartpole: 5e-8 relative there); a different decision of the search would be >= 1e-3
+        np.testing.assert_allclose(out["theta"], final["theta"], rtol=1e-6)
         assert out["ess"] == pytest.approx(final["ess"])
     assert cli_main(["offline", "--bag", str(BAGS / "lqr.mcap"), "--ess-threshold", "3"]) == 0
     text = capsys.readouterr().out
