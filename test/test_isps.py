@@ -243,55 +243,6 @@ def test_improved_needs_a_fraction_of_the_gap_to_the_return_bound(monkeypatch, t
     assert learner.improved(TrialMemory(testbed, 5)) == improved
 
 
-def _batch_with_returns(mem, theta, returns, tag):
-    """Append one batch of LQR trials at ``theta`` whose returns are exactly ``returns`` (first reward, zeros after)."""
-    rng = np.random.default_rng(len(mem.trials))
-    ro = TB.rollout(np.asarray(theta, float), len(returns), rng)
-    k = len(mem.policies)
-    for t, R in zip(ro.to_trials(np.asarray(theta, float), "lqr", f"p{k}", [f"p{k}/{i}" for i in range(len(returns))]),
-                    returns):
-        r = np.zeros_like(np.asarray(t.rewards))
-        r[0] = R
-        mem.add(dataclasses.replace(t, rewards=r))
-
-
-def test_replicate_start_runs_a_noisy_first_policy_again_until_the_gain_is_significant_or_the_budget_is_spent():
-    # first batch bimodal (7 at -1, 3 at -300: mean -90.7, s.e. 45.7); the second policy -1 +- 0.02: the gain
-    # of 89.7 beats 2 of the best's s.e. but not 2 of the combined ones (91.4), so the start is run again
-    start, better = THETA0, lqr_theta(-0.5, 0.3)
-    mem = TrialMemory("lqr", 2)
-    _batch_with_returns(mem, start, [-1.0] * 7 + [-300.0] * 3, "a")
-    _batch_with_returns(mem, better, list(-1.0 + 0.1 * np.linspace(-1, 1, 10)), "b")
-    off = TrustRegionISPSLearner(TB.policy, make_config("isps"), np.random.default_rng(0))
-    assert not off.improved(mem) and "start_replicate" not in off.propose(mem).diagnostics
-    learner = TrustRegionISPSLearner(TB.policy, make_config("isps", replicate_start=2), np.random.default_rng(0))
-    for extra in range(2):  # pooled: 20 trials (gain 44.9 vs 49), then 30 (29.9 vs 33.3): never significant
-        p = learner.propose(mem)
-        assert p.diagnostics["start_replicate"] == 1.0 and np.array_equal(p.theta, start), extra
-        assert p.diagnostics["predicted"] == pytest.approx(learner.start_means(mem)[1][0])
-        _batch_with_returns(mem, start, [-1.0] * 10, f"r{extra}")
-        assert not learner.improved(mem)
-    assert learner.start_means(mem)[1][0] == pytest.approx((27 * -1.0 + 3 * -300.0) / 30)
-    assert "start_replicate" not in learner.propose(mem).diagnostics  # budget spent: the usual step
-
-
-def test_improved_pools_the_first_policys_batches_with_replicate_start():
-    # first batch alone: -90.7 +- 45.7, gain 89.7 < 91.4; with a second batch of -80s the start is -85.4 +- 22.3,
-    # and the gain of 84.4 beats 2 combined s.e. (44.6)
-    start, better = THETA0, lqr_theta(-0.5, 0.3)
-    mem = TrialMemory("lqr", 2)
-    _batch_with_returns(mem, start, [-1.0] * 7 + [-300.0] * 3, "a")
-    _batch_with_returns(mem, better, list(-1.0 + 0.1 * np.linspace(-1, 1, 10)), "b")
-    _batch_with_returns(mem, start, [-80.0] * 10, "c")
-    on = TrustRegionISPSLearner(TB.policy, make_config("isps", replicate_start=1), np.random.default_rng(0))
-    off = TrustRegionISPSLearner(TB.policy, make_config("isps"), np.random.default_rng(0))
-    assert on.improved(mem) and not off.improved(mem)
-    assert on.start_means(mem)[1][2] == -np.inf  # the start's own second batch is not a "better policy"
-    for bad in (-1, 1.5, True):
-        with pytest.raises(ValueError, match="replicate_start"):
-            make_config("isps", replicate_start=bad)
-
-
 def test_gp_safe_fraction_and_explore_ei_are_validated():
     for name in ("gp_safe_fraction", "explore_ei"):
         for bad in (-0.1, float("nan"), float("inf")):

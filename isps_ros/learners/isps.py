@@ -204,12 +204,6 @@ class ISPSConfig(SearchConfig):
     #: a run that has not improved on its first policy re-opens the region to gp_region_max once the smallest
     #: region has failed twice more (where it would otherwise replicate: TuRBO's restart)
     gp_restart_unimproved: bool = True
-    #: a run not yet improved whose best batch beats the first by tr_z of the best's own standard errors
-    #: (and by improve_fraction), but not by tr_z of the combined ones, runs its first policy again, up to
-    #: this many extra batches: a noisy first batch (acrobot's bimodal starts) must be measured again
-    #: before it keeps the gate open; improved() then compares with all of the first policy's batches
-    #: (0: never)
-    replicate_start: int = 0
     #: the global step searches only the safe set, where the GP's lower bound mean - tr_z sd is at least
     #: the GP's at the first policy minus this fraction of its distance to the return's upper bound
     #: (SafeOpt; 0: no safe set, nor where no bound is known)
@@ -243,9 +237,6 @@ class ISPSConfig(SearchConfig):
             raise ValueError("need 0 < tr_min_radius <= tr_radius <= tr_max_radius")
         if not self.tr_factor > 1:
             raise ValueError(f"tr_factor must be > 1, got {self.tr_factor!r}")
-        if isinstance(self.replicate_start, bool) or int(self.replicate_start) != self.replicate_start \
-                or self.replicate_start < 0:
-            raise ValueError(f"replicate_start must be an integer >= 0, got {self.replicate_start!r}")
         if int(self.explore_harm) != self.explore_harm or self.explore_harm < 0:
             raise ValueError(f"explore_harm must be an integer >= 0, got {self.explore_harm!r}")
         if not self.gp_grow_z >= 0:
@@ -433,16 +424,6 @@ class TrustRegionISPSLearner(Learner):
         self._calibrate(memory)
         self._calibrate_region(memory)
         improved = self._prepare_search(memory)
-        if self.config.replicate_start > 0 and not improved and self._start_needs_replication(memory):
-            _, means, _ = self.start_means(memory)
-            self._last, self._last_global = None, None
-            theta0 = np.array(memory.policy_thetas[0])
-            e = self.search.estimator(memory).evaluate(theta0, baseline=False)
-            d = {"start_replicate": 1.0, "u_hat": float(e.u_hat[0]), "ess": float(e.ess[0]), "global_step": 0.0, "predicted": float(means[0]), "improved": 0.0,
-                 "tr_radius": self.radius, "gp_region": self.region, "gp_failures": float(self._failures),
-                 "gp_harm": float(self.harm), "gp_replicate_next": float(self._replicate),
-                 "tr_divergence": float("nan")}
-            return Proposal(theta0, self.config.trials_per_iteration, d)
         result = self.last_result = self.search.search(memory)
         est = self.search._estimator
         se0 = float(est.evaluate(result.path[0], baseline=False).se[0])  # se needs no baseline
@@ -503,46 +484,12 @@ class TrustRegionISPSLearner(Learner):
 
     def improved(self, memory: TrialMemory) -> bool:
         """Is the best past policy's mean return above the first policy's by more than ``tr_z`` standard errors,
-        and (``improve_fraction``) by that fraction of the first mean's distance to the return's upper bound?
-
-        With ``replicate_start`` the first policy's mean and standard error are those of all its batches.
-        """
-        _, means, sems = self.start_means(memory)
+        and (``improve_fraction``) by that fraction of the first mean's distance to the return's upper bound?"""
+        _, means, sems = self.policy_means(memory)
         b = int(np.argmax(means))
         gain = means[b] - means[0]
         cfg = self.config
         if not gain > cfg.tr_z * np.hypot(sems[b], sems[0]):
-            return False
-        bound = return_upper_bound(memory.testbed)
-        return bool(not cfg.improve_fraction or bound is None or gain >= cfg.improve_fraction * (bound - means[0]))
-
-    def start_means(self, memory: TrialMemory) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """:meth:`policy_means`, but with ``replicate_start`` entry 0 pools every batch run at the first theta."""
-        thetas, means, sems = self.policy_means(memory)
-        if self.config.replicate_start <= 0:
-            return thetas, means, sems
-        same = np.all(thetas == thetas[0], axis=1)
-        if np.count_nonzero(same) > 1:
-            R = memory.returns(self.config.gamma)
-            theta_of = memory.policy_thetas[memory.arrays().policy_index]
-            r0 = R[np.all(theta_of == thetas[0], axis=1)]
-            means, sems = means.copy(), sems.copy()
-            means[0], sems[0] = float(np.mean(r0)), float(np.std(r0, ddof=1) / np.sqrt(r0.size))
-            means[same & (np.arange(same.size) > 0)] = -np.inf  # the same policy: not a better one
-        return thetas, means, sems
-
-    def _start_needs_replication(self, memory: TrialMemory) -> bool:
-        """``replicate_start``: the first theta has at most that many extra batches, and the best batch beats all
-        of them pooled by ``tr_z`` of its own standard errors and by ``improve_fraction``, but not by ``tr_z``
-        of the combined ones."""
-        thetas, means, sems = self.policy_means(memory)
-        if np.count_nonzero(np.all(thetas == thetas[0], axis=1)) > self.config.replicate_start or len(means) < 2:
-            return False
-        thetas, means, sems = self.start_means(memory)  # the first theta's batches pooled
-        b = int(np.argmax(means))
-        gain = means[b] - means[0]
-        cfg = self.config
-        if not gain > cfg.tr_z * sems[b] or gain > cfg.tr_z * np.hypot(sems[b], sems[0]):
             return False
         bound = return_upper_bound(memory.testbed)
         return bool(not cfg.improve_fraction or bound is None or gain >= cfg.improve_fraction * (bound - means[0]))
