@@ -12,23 +12,21 @@ the lower bound sees when a policy narrows by 10% at sigma = 0.010 on its own tr
 from __future__ import annotations
 
 import argparse
-import csv
-import glob
-import os
+from pathlib import Path
 
 import numpy as np
 from scipy.optimize import brentq
 
-from isps_ros.testbeds.lqr import HORIZON, lqr_expected_return, lqr_gain, lqr_optimal_policy, lqr_sigma, lqr_theta
+from isps_ros.experiment import read_run
+from isps_ros.testbeds.lqr import (HORIZON, lqr_best_gain, lqr_expected_return, lqr_gain, lqr_optimal_policy,
+                                   lqr_sigma, lqr_theta)
 
 L_STAR, _, U_STAR = lqr_optimal_policy()
-_GAINS = np.linspace(-0.6, -0.2, 4001)  # around L* = -0.392: the best gain at a small sigma lies there
 
 
 def best_gap(sigma: float) -> float:
-    """Gap to U* of the best policy with this sigma (the best gain on a grid around L*)."""
-    u = lqr_expected_return(np.stack([lqr_theta(L, sigma) for L in _GAINS]))
-    return float(u.max() / U_STAR - 1.0)
+    """Gap to U* of the best policy with this sigma (:func:`lqr_best_gain`)."""
+    return lqr_best_gain(sigma)[1] / U_STAR - 1.0
 
 
 def sigma_for_gap(gap: float) -> float:
@@ -36,11 +34,9 @@ def sigma_for_gap(gap: float) -> float:
     return float(brentq(lambda s: best_gap(s) - gap, 0.0011, 0.2))
 
 
-def read(path: str) -> np.ndarray:
+def read(path: Path) -> np.ndarray:
     """The run's policies as (iterations, 2) theta rows."""
-    with open(path) as f:
-        rows = list(csv.DictReader(line for line in f if not line.startswith("#")))
-    return np.array([[float(r["theta_0"]), float(r["theta_1"])] for r in rows])
+    return np.array([[r["theta_0"], r["theta_1"]] for r in read_run(path)[0]])
 
 
 def main(argv=None) -> None:
@@ -50,13 +46,13 @@ def main(argv=None) -> None:
     ap.add_argument("--run", help="print this run (file name without .csv) iteration by iteration")
     a = ap.parse_args(argv)
     if a.run:
-        th = read(os.path.join(a.out, a.run + ".csv"))
+        th = read(Path(a.out) / f"{a.run}.csv")
         print("iteration sigma L U gap")
         for i, t in enumerate(th, 1):
             u = float(lqr_expected_return(t))
             print(f"{i} {float(lqr_sigma(t[1])):.4f} {float(lqr_gain(t[0])):.4f} {u:.4f} {u / U_STAR - 1:.2%}")
         return
-    files = sorted(glob.glob(os.path.join(a.out, f"lqr__{a.algorithm}__*.csv")))
+    files = sorted(Path(a.out).glob(f"lqr__{a.algorithm}__*.csv"))
     if not files:
         raise SystemExit(f"no lqr__{a.algorithm}__*.csv in {a.out}")
     print(f"{len(files)} runs in {a.out}; U* = {U_STAR:.4f} at L* = {L_STAR:.3f}, sigma* = 0.001\n")

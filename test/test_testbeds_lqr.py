@@ -6,6 +6,7 @@ from scipy.stats import norm
 from isps_ros.testbeds import make
 from isps_ros.testbeds.lqr import (
     LQRPolicy,
+    lqr_best_gain,
     lqr_expected_return,
     lqr_gain,
     lqr_optimal_policy,
@@ -54,6 +55,18 @@ def test_optimum_is_the_riccati_gain_and_dominates():
     thetas = np.random.default_rng(0).uniform(-4, 4, size=(500, 2))
     assert np.all(lqr_expected_return(thetas) <= U)
     assert lqr_expected_return(lqr_theta(L, 0.0010001)) == pytest.approx(U, abs=1e-6)
+
+
+def test_best_gain_at_a_fixed_sigma_maximises_the_closed_form_and_u_falls_with_sigma():
+    gains = np.linspace(-1.99, -0.01, 3001)
+    previous = np.inf
+    for sigma in (0.0011, 0.01, 0.05, 0.3):  # lqr_theta needs sigma > 0.001
+        L, U = lqr_best_gain(sigma)
+        grid = lqr_expected_return(np.stack([lqr_theta(g, sigma) for g in gains]))
+        assert U >= grid.max() - 1e-12 and U == pytest.approx(float(lqr_expected_return(lqr_theta(L, sigma))), abs=1e-9)
+        assert U < previous  # U is decreasing in sigma (the reason sigma* is the class's infimum)
+        previous = U
+    assert lqr_best_gain(0.001) == (lqr_optimal_policy()[0], lqr_optimal_return())
 
 
 def test_log_prob_matches_scipy_for_a_batch_of_thetas():

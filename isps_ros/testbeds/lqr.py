@@ -84,25 +84,33 @@ def lqr_expected_return(theta: np.ndarray, horizon: int = HORIZON) -> np.ndarray
     return float(J[0]) if single else J
 
 
-def lqr_optimal_policy(horizon: int = HORIZON) -> tuple[float, float, float]:
-    """The best policy of the class: (L*, sigma*, U*).
+def lqr_best_gain(sigma: float, horizon: int = HORIZON) -> tuple[float, float]:
+    """The best gain of the class at a fixed ``sigma``: (L, U(L, sigma)).
 
-    U is decreasing in sigma, so sigma* = 0.001 (the infimum of the class, reached as
-    K2 -> +inf); L* maximises the closed form over (-1.999, -0.001) (grid, then a
-    bounded scalar search around the best grid point).
+    L maximises the closed form over (-1.999, -0.001): a grid, then a bounded scalar
+    search around the best grid point.
     """
     grid = np.linspace(L_LOW + 1e-6, L_LOW + L_SPAN - 1e-6, 2001)
-    sig = np.full_like(grid, SIGMA_LOW)
-    J = _closed_form(grid, sig, horizon)
+    J = _closed_form(grid, np.full_like(grid, sigma), horizon)
     i = int(np.argmax(J))
     lo, hi = grid[max(i - 1, 0)], grid[min(i + 1, grid.size - 1)]
     res = optimize.minimize_scalar(
-        lambda L: -_closed_form(np.array(L), np.array(SIGMA_LOW), horizon),
+        lambda L: -_closed_form(np.array(L), np.array(sigma), horizon),
         bounds=(lo, hi),
         method="bounded",
         options={"xatol": 1e-10},
     )
-    return float(res.x), SIGMA_LOW, float(-res.fun)
+    return float(res.x), float(-res.fun)
+
+
+def lqr_optimal_policy(horizon: int = HORIZON) -> tuple[float, float, float]:
+    """The best policy of the class: (L*, sigma*, U*).
+
+    U is decreasing in sigma, so sigma* = 0.001 (the infimum of the class, reached as
+    K2 -> +inf); L* is :func:`lqr_best_gain` there.
+    """
+    L, U = lqr_best_gain(SIGMA_LOW, horizon)
+    return L, SIGMA_LOW, U
 
 
 def lqr_optimal_return(horizon: int = HORIZON) -> float:
