@@ -9,8 +9,10 @@ the testbed's Section-7 pool (the same pool for every algorithm).  It is written
   (CMA-ES runs one trial per candidate; the runner groups its M consecutive trials
   into one iteration, so its row is one generation).  Columns: see :data:`BASE_COLUMNS`.
   The first line is a ``#`` comment with the run name, seeds and config (JSON);
-* ``<run_name>.json``: the same metadata plus the wall time (the CSV itself holds no
-  times, so the same seed gives byte-identical CSVs).
+* ``<run_name>.json``: the same metadata plus the wall time and ``final_theta``, the final
+  policy the run hands over (the learner's ``recommend`` on the whole memory, what a ROS run
+  publishes with ``trials_wanted = 0``; the CSV's last row is the last policy *run*).  The CSV
+  holds neither, so the same seed gives byte-identical CSVs.
 
 Both are written atomically (temp file + ``os.replace``), the JSON first, so a CSV that
 exists is complete; :func:`run_grid` skips runs whose CSV is complete and whose
@@ -254,7 +256,7 @@ def run_experiment(testbed: str, algorithm: str, initial_policy: int = 0, seed: 
     rows : list of dict
         See :func:`rows_from_reports`.
     meta : dict
-        See :func:`run_metadata`, plus ``wall_time_s``.
+        See :func:`run_metadata`, plus ``wall_time_s`` and ``final_theta`` (the final policy, shape (n,)).
     """
     from isps_ros.runner import run_in_process
 
@@ -268,6 +270,7 @@ def run_experiment(testbed: str, algorithm: str, initial_policy: int = 0, seed: 
                              initial_policy=int(initial_policy), theta0=meta["theta0"],
                              testbed_options=meta.get("testbed_options"))
     meta["wall_time_s"] = time.perf_counter() - t0
+    meta["final_theta"] = [float(v) for v in reports[-1].next_theta]  # the last report's proposal: recommend()
     return rows_from_reports(testbed, algorithm, reports), meta
 
 
@@ -280,7 +283,8 @@ def _atomic_write(path: Path, text: str) -> None:
 
 
 def _comparable(meta: dict) -> dict:
-    return {k: v for k, v in meta.items() if k != "wall_time_s"}
+    """The metadata that determines a run (what its CSV records): without what the run measured."""
+    return {k: v for k, v in meta.items() if k not in ("wall_time_s", "final_theta")}
 
 
 def csv_text(rows: list[dict], columns: list[str], meta: dict) -> str:

@@ -11,6 +11,9 @@ import pytest
 
 from isps_ros import experiment as ex
 from isps_ros.cli import main
+from isps_ros.learners import make_config, make_learner
+from isps_ros.testbeds import make as make_testbed
+from isps_ros.trial import TrialMemory
 from isps_ros.runner import run_in_process
 from isps_ros.testbeds.lqr import lqr_expected_return
 
@@ -50,6 +53,18 @@ def test_csv_rows_equal_the_runners_reports(tmp_path):
     meta = json.loads(path.with_suffix(".json").read_text())
     assert meta["seed"] == 2 and meta["sim_seed"] == ex.sim_seed_of(2, 3) and meta["initial_policy"] == 3
     assert meta["config"]["trials_per_iteration"] == 5 and "wall_time_s" in meta
+    # the policy the run hands over: recommend() on the whole memory, not the last policy run
+    memory = TrialMemory("lqr", 2)
+    for rep in reports:
+        memory.extend(rep.trials)
+    learner = make_learner("ours", make_testbed("lqr").policy, np.random.default_rng(2),
+                           make_config("ours", trials_per_iteration=5))
+    assert meta["final_theta"] == list(reports[-1].next_theta)
+    # (a memory built in one go rounds its mixture cache differently from the run's incremental one: ~1e-13)
+    np.testing.assert_allclose(meta["final_theta"], learner.recommend(memory).theta, rtol=1e-9)
+    assert meta["final_theta"] != list(reports[-1].theta)
+    assert "final_theta" not in path.read_text() and ex.is_complete(path, {k: v for k, v in meta.items()
+                                                                           if k not in ("wall_time_s", "final_theta")})
 
 
 def test_cmaes_rows_are_one_generation_of_M_trials(tmp_path):
