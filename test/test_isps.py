@@ -638,3 +638,24 @@ def test_bo_is_a_function_of_the_memory_and_improves_lqr():
     reports = run_in_process("lqr", "bo", theta0=THETA0, iterations=15, seed=0, sim_seed=3, per_trial=False)
     best = max(lqr_expected_return(r.theta) for r in reports)
     assert best > lqr_expected_return(THETA0) + 0.5 * (TB.optimal_return() - lqr_expected_return(THETA0))
+
+
+def test_bo_hands_over_its_best_batch_not_its_next_expected_improvement_point():
+    thetas = [THETA0, lqr_theta(-0.5, 0.3), lqr_theta(-0.3, 0.8)]
+    mem = _lqr_memory(thetas)
+    learner = make_learner("bo", TB.policy, np.random.default_rng(4))
+    means = [np.mean(mem.returns()[mem.arrays().policy_index == j]) for j in range(3)]
+    assert int(np.argmax(means)) == 1  # the closed form agrees: the best policy has the best batch
+    assert np.argmax([lqr_expected_return(t) for t in thetas]) == 1
+    rec = learner.recommend(mem)
+    np.testing.assert_array_equal(rec.theta, thetas[1])
+    assert rec.diagnostics["best_return"] == means[1]
+    assert not np.array_equal(learner.propose(mem).theta, rec.theta)
+    # a session's final policy (the bag's final policy, final.json) is that recommendation
+    sessions = []
+    reports = run_in_process("lqr", "bo", theta0=THETA0, iterations=6, seed=0, sim_seed=3, per_trial=False,
+                             session_out=sessions)
+    best = reports[int(np.argmax([r.mean_return for r in reports]))].theta
+    np.testing.assert_array_equal(sessions[0].final_result()["theta"], best)
+    with pytest.raises(ValueError, match="no complete batch"):
+        learner.recommend(_lqr_memory([THETA0], n=3))

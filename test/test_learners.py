@@ -357,6 +357,17 @@ def test_cmaes_proposes_one_trial_per_candidate_one_generation_per_iteration():
     np.testing.assert_array_equal(np.random.get_state()[1], state)  # numpy's global rng untouched
 
 
+def test_cmaes_hands_over_its_mean_not_a_candidate():
+    learner, mem, proposals = run("cmaes", budget=10 + 3 * M + 4)  # mid-generation: 4 candidates of the 4th run
+    rec = learner.recommend(mem)
+    assert learner.generation == 3
+    np.testing.assert_array_equal(rec.theta, learner.mean)
+    assert not any(np.array_equal(rec.theta, p.theta) for p in proposals)
+    # a fresh learner on the same memory (a resumed run) hands over the same policy
+    fresh = make_learner("cmaes", POLICY, np.random.default_rng(100))
+    np.testing.assert_array_equal(fresh.recommend(mem).theta, rec.theta)
+
+
 def test_cmaes_tells_on_trials_per_candidate():
     learner, mem, proposals = run("cmaes", budget=10 + 2 * M, trials_per_candidate=2)
     assert all(p.n_trials == 2 for p in proposals)

@@ -9,7 +9,8 @@ evaluations first -- through its ask/tell :class:`skopt.Optimizer`, which is wha
 (M) trials at one theta, told as the negative mean return (skopt minimises).  The
 initial policy's batch (iteration 1) is the first evaluation, as ``gp_minimize``'s
 ``x0``.  BO uses each trial once, through its batch mean; it does not look inside
-trajectories.
+trajectories.  The final policy (:meth:`BayesOptLearner.recommend`) is the evaluated theta
+with the best batch mean, what ``gp_minimize`` returns.
 
 Search box
 ----------
@@ -129,6 +130,18 @@ class BayesOptLearner(Learner):
         for i, v in enumerate(xs[best] if xs else theta):
             diag[f"best_theta_{i}"] = float(v)
         return Proposal(theta, cfg.trials_per_iteration, diag)
+
+    def recommend(self, memory: TrialMemory) -> Proposal:
+        """The final policy: the evaluation with the best batch mean, as ``gp_minimize`` returns (``res.x``).
+
+        Not :meth:`propose`, whose next expected-improvement point is an exploratory step.
+        """
+        xs, ys = self.evaluations(memory)
+        if not xs:
+            raise ValueError(f"no complete batch of {self.config.trials_per_iteration} trials in memory yet")
+        best = int(np.argmax(ys))
+        return Proposal(xs[best], self.config.trials_per_iteration,
+                        {"evaluations": float(len(xs)), "best_return": float(ys[best])})
 
 
 def _skopt():

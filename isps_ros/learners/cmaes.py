@@ -35,7 +35,8 @@ incremental (only new trials are looked at); a different memory object, or one
 with fewer trials, triggers a replay from scratch.
 
 The initial policy's own trials are not a CMA-ES evaluation (x0 is the mean, not a
-sampled candidate); trials of parameters that are not candidates are ignored.
+sampled candidate); trials of parameters that are not candidates are ignored.  The final
+policy (:meth:`CMAESLearner.recommend`) is the mean, not a candidate.
 
 This module never imports rclpy.
 """
@@ -182,6 +183,16 @@ class CMAESLearner(Learner):
             "best_return": float(self.best_return),
         }
         return Proposal(theta, int(self.config.trials_per_candidate - have), diag)
+
+    def recommend(self, memory: TrialMemory) -> Proposal:
+        """The final policy: CMA-ES's mean after every complete generation in memory (pycma's ``xfavorite``).
+
+        Not :meth:`propose`, whose next candidate is a sample around the mean.
+        """
+        self.propose(memory)  # absorb the memory and tell every complete generation
+        diag = {"generation": float(self.generation), "sigma": float(self.es.sigma),
+                "best_return": float(self.best_return)}
+        return Proposal(self.mean, self.config.trials_per_candidate, diag)
 
     @property
     def mean(self) -> np.ndarray:
