@@ -90,6 +90,19 @@ def mean_se(v) -> tuple[float, float]:
     return float(v.mean()), float(v.std(ddof=1) / math.sqrt(v.size)) if v.size > 1 else math.nan
 
 
+def fresh_returns(testbed: str, rows: list[dict], n: int, run: tuple[int, int]) -> tuple[np.ndarray, np.ndarray]:
+    """The fresh returns of :func:`fresh_check`: the initial policy's, shape (n,), and the last WINDOW policies'
+    (n // WINDOW each), concatenated."""
+    from isps_ros import testbeds
+
+    tb = testbeds.make(testbed)
+    rng = np.random.default_rng([20261215, *run])
+    names = sorted((c for c in rows[0] if c.startswith("theta_")), key=lambda c: int(c.split("_")[1]))
+    theta = lambda r: np.array([r[c] for c in names])  # noqa: E731
+    start = tb.rollout(theta(rows[0]), n, rng).returns
+    return start, np.concatenate([tb.rollout(theta(r), n // WINDOW, rng).returns for r in rows[-WINDOW:]])
+
+
 def fresh_check(testbed: str, rows: list[dict], n: int, run: tuple[int, int]) -> tuple[float, float, float, float]:
     """The same comparison on fresh trials: the initial policy and each of the last WINDOW policies run again.
 
@@ -99,14 +112,7 @@ def fresh_check(testbed: str, rows: list[dict], n: int, run: tuple[int, int]) ->
     generator ``np.random.default_rng([20261215, policy, seed])``.  Returns the fresh means of
     the initial and of the last policies, their difference and its standard error.
     """
-    from isps_ros import testbeds
-
-    tb = testbeds.make(testbed)
-    rng = np.random.default_rng([20261215, *run])
-    names = sorted((c for c in rows[0] if c.startswith("theta_")), key=lambda c: int(c.split("_")[1]))
-    theta = lambda r: np.array([r[c] for c in names])  # noqa: E731
-    start = tb.rollout(theta(rows[0]), n, rng).returns
-    end = np.concatenate([tb.rollout(theta(r), n // WINDOW, rng).returns for r in rows[-WINDOW:]])
+    start, end = fresh_returns(testbed, rows, n, run)
     se = math.sqrt(start.var(ddof=1) / start.size + end.var(ddof=1) / end.size)
     return float(start.mean()), float(end.mean()), float(end.mean() - start.mean()), se
 

@@ -1,0 +1,139 @@
+"""What an ``isps`` run hands over: its final policy against its start and its last policies run, on fresh trials.
+
+The targets judge a run by the trials of its last 5 iterations, which include exploratory
+(GP) steps.  What a robot user keeps at the end is the *final* policy: ``recommend`` on the
+whole memory, the local search's best lower bound, never a GP step (what a ROS run publishes
+with ``trials_wanted = 0``; a grid run's JSON sidecar records it as ``final_theta``).  For
+every ``isps`` run of a grid directory this measures, on fresh trials:
+
+* the initial policy (``--fresh`` trials) and the last 5 policies run (``--fresh // 5``
+  each), exactly as ``bench/isps_targets.py --fresh`` does (its generator, so the same
+  numbers);
+* the final policy (``--fresh`` trials; generator ``np.random.default_rng([20261221,
+  policy, seed])``);
+* the policy of the run's best batch (``--fresh`` trials; generator ``[20261222, policy,
+  seed]``): what a user who keeps the best-looking policy run would get.  LQR: every value
+  is the closed form instead.
+
+and prints per testbed the means, final - initial and final - last 5 (mean ± s.e. over the
+runs), and the runs whose final policy is below the initial one, or below the last 5,
+beyond 2 standard errors of that run's difference.  Then the final policy of every other
+algorithm of the directory (``bo``: its best batch, as ``gp_minimize`` returns; ``cmaes``:
+its mean; the search and gradient learners: their next step), on ``--fresh`` fresh trials of
+the same generator, and isps - X over the same (initial policy, seed) runs.
+
+    python bench/isps_handover.py --out runs/base15h
+    python bench/isps_handover.py --out runs/base15h --testbed acrobot --fresh 200
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import math
+from pathlib import Path
+
+import numpy as np
+
+from isps_ros import testbeds
+from isps_ros.experiment import read_run
+from isps_ros.testbeds.lqr import lqr_expected_return
+from isps_targets import WINDOW, fresh_returns
+
+
+def final_returns(testbed: str, theta: np.ndarray, n: int, run: tuple[int, int], key: int = 20261221) -> np.ndarray:
+    """``n`` fresh returns of a policy (the final one by default), shape (n,) (generator [key, policy, seed])."""
+    return testbeds.make(testbed).rollout(theta, n, np.random.default_rng([key, *run])).returns
+
+
+def final_policy(path: Path) -> np.ndarray:
+    """``final_theta`` of a run's JSON sidecar, shape (n,)."""
+    sidecar = json.loads(path.with_suffix(".json").read_text())
+    if "final_theta" not in sidecar:
+        raise SystemExit(f"{path.with_suffix('.json')}: no final_theta (a grid made before it was recorded: rerun it)")
+    return np.asarray(sidecar["final_theta"], float)
+
+
+def mean_se(R: np.ndarray) -> tuple[float, float]:
+    return float(R.mean()), float(R.std(ddof=1) / math.sqrt(R.size))
+
+
+def measure(path: Path, n: int, final_only: bool = False) -> dict:
+    """One run: fresh (LQR: closed-form) mean and s.e. of its final policy and, unless ``final_only``, of its
+    initial policy and of its last WINDOW policies run."""
+    rows, meta = read_run(path)
+    final = final_policy(path)
+    testbed, run = meta["testbed"], (meta["initial_policy"], meta["seed"])
+    names = sorted((c for c in rows[0] if c.startswith("theta_")), key=lambda c: int(c.split("_")[1]))
+    best = np.array([rows[int(np.argmax([r["mean_return"] for r in rows]))][c] for c in names])
+    if testbed == "lqr":
+        out = {"run": run, "final": (float(lqr_expected_return(final)), 0.0)}
+        if not final_only:
+            thetas = np.array([[r[c] for c in names] for r in rows])
+            out["start"] = (float(lqr_expected_return(thetas[0])), 0.0)
+            out["last"] = (float(np.mean(lqr_expected_return(thetas[-WINDOW:]))), 0.0)
+            out["best"] = (float(lqr_expected_return(best)), 0.0)
+        return out
+    out = {"run": run, "final": mean_se(final_returns(testbed, final, n, run))}
+    if not final_only:
+        R0, R1 = fresh_returns(testbed, rows, n, run)
+        out["start"], out["last"] = mean_se(R0), mean_se(R1)
+        out["best"] = mean_se(final_returns(testbed, best, n, run, 20261222))
+    return out
+
+
+def sem(x: np.ndarray) -> float:
+    return float(np.std(x, ddof=1) / math.sqrt(x.size))
+
+
+def handover_row(tb: str, ms: list[dict]) -> str:
+    """The isps table's row of one testbed."""
+    v = {k: np.array([m[k][0] for m in ms]) for k in ("start", "last", "final", "best")}
+    se = {k: np.array([m[k][1] for m in ms]) for k in ("start", "last", "final")}
+    cells = []
+    for ref in ("start", "last"):
+        d = v["final"] - v[ref]
+        below = [m["run"] for m, dd, s in zip(ms, d, np.hypot(se["final"], se[ref])) if dd < -2 * s]  # LQR: s = 0
+        cells.append((f"{d.mean():+.4g} ± {sem(d):.2g}",
+                      f"{len(below)}" + (" (" + ", ".join(f"p{p} s{s}" for p, s in below) + ")" if below else "")))
+    return (f"| {tb} | {len(ms)} | {v['start'].mean():.4g} | {v['last'].mean():.4g} | {v['final'].mean():.4g} | "
+            f"{v['best'].mean():.4g} | {cells[0][0]} | {cells[1][0]} | {cells[0][1]} | {cells[1][1]} |")
+
+
+def main(argv=None) -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--out", default="runs/reproduce", help="a grid directory")
+    ap.add_argument("--testbed", nargs="+", default=["lqr", "cartpole", "mountain_car", "acrobot"])
+    ap.add_argument("--fresh", type=int, default=500, help="fresh trials of the initial and of each final policy")
+    a = ap.parse_args(argv)
+    out = Path(a.out)
+    print(f"fresh trials: {a.fresh} of the initial and of each final policy, {a.fresh // WINDOW} of each of the last "
+          f"{WINDOW} run (LQR: closed form)\n")
+    print("| testbed | runs | initial | last 5 run | final (handed over) | best batch's policy | final - initial | "
+          "final - last 5 | final below initial (2 s.e.) | final below last 5 (2 s.e.) |")
+    print("|---|---|---|---|---|---|---|---|---|---|")
+    isps = {}
+    for tb in a.testbed:
+        files = sorted(out.glob(f"{tb}__isps__*.csv"))
+        if files:
+            isps[tb] = [measure(f, a.fresh) for f in files]
+            print(handover_row(tb, isps[tb]))
+    print("\nfinal policies of every algorithm (mean ± s.e. over the runs; isps - X paired over the same runs)\n")
+    print("| testbed | algorithm | runs | final policy | isps - X | isps better in |")
+    print("|---|---|---|---|---|---|")
+    for tb, ms in isps.items():
+        mine = {m["run"]: m["final"][0] for m in ms}
+        algs = sorted({f.name.split("__")[1] for f in out.glob(f"{tb}__*.csv")} - {"isps"})
+        mine_all = np.array(list(mine.values()))
+        print(f"| {tb} | isps | {len(ms)} | {mine_all.mean():.4g} ± {sem(mine_all):.2g} | | |")
+        for alg in algs:
+            theirs = {m["run"]: m["final"][0] for m in (measure(f, a.fresh, final_only=True)
+                                                         for f in sorted(out.glob(f"{tb}__{alg}__*.csv")))}
+            both = sorted(set(mine) & set(theirs))
+            d = np.array([mine[r] - theirs[r] for r in both])
+            t = np.array(list(theirs.values()))
+            print(f"| {tb} | {alg} | {len(t)} | {t.mean():.4g} ± {sem(t):.2g} | {d.mean():+.4g} ± {sem(d):.2g} | "
+                  f"{int(np.sum(d > 0))}/{d.size} |")
+
+
+if __name__ == "__main__":
+    main()
