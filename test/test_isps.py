@@ -243,6 +243,27 @@ def test_improved_needs_a_fraction_of_the_gap_to_the_return_bound(monkeypatch, t
     assert learner.improved(TrialMemory(testbed, 5)) == improved
 
 
+@pytest.mark.parametrize("J, gain, improved", [
+    (2, 2.9, True),     # one later policy: no pick, z = tr_z = 2 (threshold 2 sqrt 2 = 2.83)
+    (11, 3.9, False),   # the best of 10: z = 2.84, threshold 4.01
+    (11, 4.1, True),
+    (50, 4.6, False),   # the best of 49: z = 3.31, threshold 4.68
+    (50, 4.8, True),
+])
+def test_improve_multiplicity_is_bonferronis_z_for_the_best_of_the_later_policies(monkeypatch, J, gain, improved):
+    learner = TrustRegionISPSLearner(make("cartpole").policy,
+                                     make_config("isps", improve_fraction=0.0, improve_multiplicity=True),
+                                     np.random.default_rng(0))
+    means = np.full(J, -380.0)
+    means[-1] += gain
+    monkeypatch.setattr(learner, "policy_means", lambda m: (None, means, np.ones(J)))
+    assert learner.improved(TrialMemory("cartpole", 5)) == improved
+    plain = TrustRegionISPSLearner(make("cartpole").policy, make_config("isps", improve_fraction=0.0),
+                                   np.random.default_rng(0))
+    monkeypatch.setattr(plain, "policy_means", lambda m: (None, means, np.ones(J)))
+    assert plain.improved(TrialMemory("cartpole", 5))  # 2 sqrt 2 = 2.83 below every gain
+
+
 def test_gp_safe_fraction_and_explore_ei_are_validated():
     for name in ("gp_safe_fraction", "explore_ei"):
         for bad in (-0.1, float("nan"), float("inf")):

@@ -131,7 +131,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-from scipy import linalg
+from scipy import linalg, special
 
 from isps_ros.estimators import Estimate, ReturnEstimator, log_ess
 from isps_ros.learners.base import Learner, Proposal
@@ -182,6 +182,9 @@ class ISPSConfig(SearchConfig):
     #: testbeds), so that a failing start's gain of a few return units is not an improvement (0: no such
     #: requirement; none either where no bound is known)
     improve_fraction: float = 0.05
+    #: "improved" compares the *best* of the J - 1 later policies with the first, so its z accounts for that
+    #: pick (Bonferroni): z = Phi^-1(1 - Phi(-tr_z) / (J - 1)) instead of tr_z (2.84 at J = 11, 3.31 at J = 50)
+    improve_multiplicity: bool = False
     #: stop taking global steps once this many of them realised a mean significantly (tr_z standard
     #: errors) below the first policy's (0, the default: never stop; it kept failing cartpole starts failing)
     explore_harm: int = 0
@@ -484,12 +487,18 @@ class TrustRegionISPSLearner(Learner):
 
     def improved(self, memory: TrialMemory) -> bool:
         """Is the best past policy's mean return above the first policy's by more than ``tr_z`` standard errors,
-        and (``improve_fraction``) by that fraction of the first mean's distance to the return's upper bound?"""
+        and (``improve_fraction``) by that fraction of the first mean's distance to the return's upper bound?
+
+        With ``improve_multiplicity`` the z is Bonferroni's for the best of the J - 1 later policies.
+        """
         _, means, sems = self.policy_means(memory)
         b = int(np.argmax(means))
         gain = means[b] - means[0]
         cfg = self.config
-        if not gain > cfg.tr_z * np.hypot(sems[b], sems[0]):
+        z = cfg.tr_z
+        if cfg.improve_multiplicity and means.size > 2:  # the best of J - 1 policies: Bonferroni
+            z = float(special.ndtri(1.0 - special.ndtr(-cfg.tr_z) / (means.size - 1)))
+        if not gain > z * np.hypot(sems[b], sems[0]):
             return False
         bound = return_upper_bound(memory.testbed)
         return bool(not cfg.improve_fraction or bound is None or gain >= cfg.improve_fraction * (bound - means[0]))
