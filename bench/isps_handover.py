@@ -53,8 +53,13 @@ def final_policy(path: Path) -> np.ndarray:
     return np.asarray(sidecar["final_theta"], float)
 
 
+def sem(x: np.ndarray) -> float:
+    """Standard error of the mean of x (k,)."""
+    return float(np.std(x, ddof=1) / math.sqrt(x.size))
+
+
 def mean_se(R: np.ndarray) -> tuple[float, float]:
-    return float(R.mean()), float(R.std(ddof=1) / math.sqrt(R.size))
+    return float(R.mean()), sem(R)
 
 
 def measure(path: Path, n: int, final_only: bool = False) -> dict:
@@ -64,7 +69,7 @@ def measure(path: Path, n: int, final_only: bool = False) -> dict:
     final = final_policy(path)
     testbed, run = meta["testbed"], (meta["initial_policy"], meta["seed"])
     names = sorted((c for c in rows[0] if c.startswith("theta_")), key=lambda c: int(c.split("_")[1]))
-    best = np.array([rows[int(np.argmax([r["mean_return"] for r in rows]))][c] for c in names])
+    best = np.array([rows[int(np.argmax([r["mean_return"] for r in rows]))][c] for c in names])  # its best batch
     if testbed == "lqr":
         out = {"run": run, "final": (float(lqr_expected_return(final)), 0.0)}
         if not final_only:
@@ -79,10 +84,6 @@ def measure(path: Path, n: int, final_only: bool = False) -> dict:
         out["start"], out["last"] = mean_se(R0), mean_se(R1)
         out["best"] = mean_se(final_returns(testbed, best, n, run, 20261222))
     return out
-
-
-def sem(x: np.ndarray) -> float:
-    return float(np.std(x, ddof=1) / math.sqrt(x.size))
 
 
 def handover_row(tb: str, ms: list[dict]) -> str:

@@ -33,7 +33,7 @@ import numpy as np  # noqa: E402
 from scipy.optimize import brentq  # noqa: E402
 
 from isps_ros.estimators import ReturnEstimator  # noqa: E402
-from isps_ros.experiment import read_run, run_metadata  # noqa: E402
+from isps_ros.experiment import read_run  # noqa: E402
 from isps_ros.learners import make_config  # noqa: E402
 from isps_ros.runner import run_in_process  # noqa: E402
 from isps_ros.testbeds import make  # noqa: E402
@@ -106,8 +106,9 @@ def memories(out: Path, algorithm: str, at=(20, 50)) -> None:
     found = {k: [] for k in at}
     for f in files:
         rows, meta = read_run(f)
-        config = make_config(algorithm, trials_per_iteration=meta["trials_per_iteration"])
-        reports = run_in_process("lqr", algorithm, iterations=max(at), trials_per_iteration=10, seed=meta["seed"],
+        m = meta["trials_per_iteration"]
+        config = make_config(algorithm, trials_per_iteration=m)
+        reports = run_in_process("lqr", algorithm, iterations=max(at), trials_per_iteration=m, seed=meta["seed"],
                                  sim_seed=meta["sim_seed"], config=config, per_trial=False,
                                  initial_policy=meta["initial_policy"], theta0=meta["theta0"])
         memory = TrialMemory("lqr", 2)
