@@ -24,6 +24,7 @@ the same generator, and isps - X over the same (initial policy, seed) runs.
 
     python bench/isps_handover.py --out runs/base15h
     python bench/isps_handover.py --out runs/base15h --testbed acrobot --fresh 200
+    python bench/isps_handover.py --out runs/base15h --testbed cartpole --runs     # and run by run
 """
 from __future__ import annotations
 
@@ -105,6 +106,7 @@ def main(argv=None) -> None:
     ap.add_argument("--out", default="runs/reproduce", help="a grid directory")
     ap.add_argument("--testbed", nargs="+", default=["lqr", "cartpole", "mountain_car", "acrobot"])
     ap.add_argument("--fresh", type=int, default=500, help="fresh trials of the initial and of each final policy")
+    ap.add_argument("--runs", action="store_true", help="also every run's final policies, one line per run")
     a = ap.parse_args(argv)
     out = Path(a.out)
     print(f"fresh trials: {a.fresh} of the initial and of each final policy, {a.fresh // WINDOW} of each of the last "
@@ -121,19 +123,28 @@ def main(argv=None) -> None:
     print("\nfinal policies of every algorithm (mean ± s.e. over the runs; isps - X paired over the same runs)\n")
     print("| testbed | algorithm | runs | final policy | isps - X | isps better in |")
     print("|---|---|---|---|---|---|")
+    finals = {}  # (testbed, algorithm) -> {run: final policy's mean}
     for tb, ms in isps.items():
-        mine = {m["run"]: m["final"][0] for m in ms}
+        mine = finals[tb, "isps"] = {m["run"]: m["final"][0] for m in ms}
         algs = sorted({f.name.split("__")[1] for f in out.glob(f"{tb}__*.csv")} - {"isps"})
         mine_all = np.array(list(mine.values()))
         print(f"| {tb} | isps | {len(ms)} | {mine_all.mean():.4g} ± {sem(mine_all):.2g} | | |")
         for alg in algs:
-            theirs = {m["run"]: m["final"][0] for m in (measure(f, a.fresh, final_only=True)
-                                                         for f in sorted(out.glob(f"{tb}__{alg}__*.csv")))}
+            theirs = finals[tb, alg] = {m["run"]: m["final"][0] for m in (
+                measure(f, a.fresh, final_only=True) for f in sorted(out.glob(f"{tb}__{alg}__*.csv")))}
             both = sorted(set(mine) & set(theirs))
             d = np.array([mine[r] - theirs[r] for r in both])
             t = np.array(list(theirs.values()))
             print(f"| {tb} | {alg} | {len(t)} | {t.mean():.4g} ± {sem(t):.2g} | {d.mean():+.4g} ± {sem(d):.2g} | "
                   f"{int(np.sum(d > 0))}/{d.size} |")
+    if a.runs:
+        for tb in isps:
+            algs = [alg for t, alg in finals if t == tb]
+            print(f"\n{tb}: final policy of each run\n\n| run | " + " | ".join(algs) + " |\n|---|"
+                  + "---|" * len(algs))
+            for run in sorted(finals[tb, "isps"]):
+                cells = [f"{finals[tb, alg][run]:.4g}" if run in finals[tb, alg] else "" for alg in algs]
+                print(f"| p{run[0]} s{run[1]} | " + " | ".join(cells) + " |")
 
 
 if __name__ == "__main__":
