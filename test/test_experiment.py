@@ -63,8 +63,7 @@ def test_csv_rows_equal_the_runners_reports(tmp_path):
     # (a memory built in one go rounds its mixture cache differently from the run's incremental one: ~1e-13)
     np.testing.assert_allclose(meta["final_theta"], learner.recommend(memory).theta, rtol=1e-9)
     assert meta["final_theta"] != list(reports[-1].theta)
-    assert "final_theta" not in path.read_text() and ex.is_complete(path, {k: v for k, v in meta.items()
-                                                                           if k not in ("wall_time_s", "final_theta")})
+    assert "final_theta" not in path.read_text() and ex.is_complete(path, meta)  # measured, not a run's identity
 
 
 def test_cmaes_rows_are_one_generation_of_M_trials(tmp_path):
