@@ -64,8 +64,13 @@ class PolicyGP:
     def _unit(self, theta: np.ndarray) -> np.ndarray:
         return (np.atleast_2d(theta) - self.low) / (self.high - self.low)
 
-    def fit(self, thetas: np.ndarray, means: np.ndarray, sems: np.ndarray, rng: np.random.Generator) -> "PolicyGP":
-        """Fit to policies ``thetas`` (J, n) with mean returns (J,) and their standard errors (J,)."""
+    def fit(self, thetas: np.ndarray, means: np.ndarray, sems: np.ndarray, rng: np.random.Generator,
+            plugin: bool = False) -> "PolicyGP":
+        """Fit to policies ``thetas`` (J, n) with mean returns (J,) and their standard errors (J,).
+
+        The expected improvement is over the best observed mean, or with ``plugin`` over the best
+        posterior mean at the observed policies (plug-in EI for noisy observations; Picheny et al. 2013).
+        """
         X = self._unit(thetas)
         y = np.asarray(means, dtype=float)
         self.mu, self.sd = float(np.mean(y)), float(np.std(y)) or 1.0
@@ -94,7 +99,7 @@ class PolicyGP:
         K = self.signal * matern52(X, X, self.lengths) + np.diag(self.noise + floor + 1e-8)
         self._chol = linalg.cho_factor(K, lower=True)
         self._alpha = linalg.cho_solve(self._chol, z)
-        self.best = float(np.max(z))
+        self.best = float(np.max(self.signal * matern52(X, X, self.lengths) @ self._alpha if plugin else z))
         return self
 
     def predict(self, theta: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

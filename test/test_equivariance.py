@@ -75,3 +75,33 @@ def test_registered_estimators_are_covered():
     # the ours/ps family spans trajectory and per-decision forms and baseline depths 0-2
     forms = {(dict(c)["estimate"], dict(c)["baseline_depth"]) for c in REGISTERED}
     assert {("trajectory", 1), ("per_decision", 0), ("per_decision", 1), ("per_decision", 2)} <= forms
+
+
+@pytest.mark.parametrize("testbed", ["cartpole", "acrobot"])
+def test_the_final_policys_covered_bound_moves_with_the_rewards_and_their_bound(monkeypatch, testbed):
+    # U_cov = c~ U_hat + (1 - c~) b L: with the step reward's lower bound b shifted and scaled as the rewards are
+    from isps_ros.learners import isps
+
+    policy = testbeds.make(testbed).policy
+    base = _memory(testbed)
+    L = base.arrays().rewards.shape[1]
+    thetas = _thetas(testbed, base)
+    b = testbeds.step_reward_lower_bound(testbed)
+
+    def bound(shift=0.0, scale=1.0):
+        mem = _memory(testbed, shift=shift, scale=scale)
+        monkeypatch.setattr(isps, "step_reward_lower_bound", lambda name: scale * b + shift)
+        learner = isps.TrustRegionISPSLearner(policy, make_config("isps"), np.random.default_rng(0))
+        learner._prepare_search(mem)
+        return learner.covered_bound(mem, thetas)
+
+    u0, se0, c0, _ = bound()
+    assert np.any(c0 < 1.0), "some theta is off the data: the bound is tested where it binds"
+    scale_of_u = np.maximum(1.0, np.abs(u0))
+    for c in (-1.0, 7.5):
+        u, se, cov, _ = bound(shift=c)
+        np.testing.assert_allclose((u - c * L - u0) / scale_of_u, 0.0, atol=1e-9, err_msg=f"shift {c}")
+        np.testing.assert_allclose(cov, c0, rtol=1e-12)
+    u, se, _, _ = bound(scale=3.0)
+    np.testing.assert_allclose((u - 3.0 * u0) / scale_of_u, 0.0, atol=1e-9, err_msg="scale 3")
+    np.testing.assert_allclose(se, 3.0 * se0, rtol=1e-9)

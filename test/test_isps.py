@@ -28,13 +28,18 @@ TB = make("lqr")
 THETA0 = lqr_theta(-0.1, 0.5)
 
 
-def _lqr_memory(thetas, n=10, seed=0):
+def _memory(testbed, thetas, n, seed=0):
+    tb = make(testbed)
     rng = np.random.default_rng(seed)
-    mem = TrialMemory("lqr", 2)
+    mem = TrialMemory(testbed, tb.policy.n_params)
     for k, th in enumerate(thetas):
-        ro = TB.rollout(np.asarray(th, float), n, rng)
-        mem.extend(ro.to_trials(np.asarray(th, float), "lqr", f"p{k}", [f"p{k}/{i}" for i in range(n)]))
+        ro = tb.rollout(np.asarray(th, float), n, rng)
+        mem.extend(ro.to_trials(np.asarray(th, float), testbed, f"p{k}", [f"p{k}/{i}" for i in range(n)]))
     return mem
+
+
+def _lqr_memory(thetas, n=10, seed=0):
+    return _memory("lqr", thetas, n, seed)
 
 
 # -- the standard error of the lower confidence bound -------------------------------------------
@@ -315,6 +320,48 @@ def test_global_step_gate(monkeypatch, gate, improved, ei, global_step):
     p = learner.propose(mem)
     assert p.diagnostics["global_step"] == global_step
     assert p.diagnostics["improved"] == float(improved)
+
+
+@pytest.mark.parametrize("escape, box_ei, global_step", [
+    (True, 1e3, 1.0),    # the region's EI fails the gate, the whole box's passes it: the box's step
+    (True, 1e-30, 0.0),  # neither passes: the local step
+    (False, 1e3, 0.0),   # off (the default): the region alone decides
+])
+def test_gp_escape_searches_the_whole_box_where_the_gate_refuses_the_region(monkeypatch, escape, box_ei, global_step):
+    mem = _lqr_memory([THETA0])
+    cfg = make_config("isps", explore_ei=0.01, explore_below=1e9, gp_escape=escape)
+    learner = TrustRegionISPSLearner(TB.policy, cfg, np.random.default_rng(0))
+    region_theta, box_theta = np.array(THETA0, float) + 0.1, np.array(THETA0, float) - 3.0
+    calls = []
+
+    def fake_global_step(m, region=None):
+        calls.append(region)
+        return (region_theta, -1.0, 0.0, None) if region is None else (box_theta, -2.0, box_ei, None)
+
+    monkeypatch.setattr(learner, "_global_step", fake_global_step)
+    monkeypatch.setattr(learner, "improved", lambda m: True)
+    p = learner.propose(mem)
+    assert calls == ([None, cfg.gp_region_max] if escape else [None])
+    assert p.diagnostics["global_step"] == global_step
+    assert p.diagnostics["gp_escape"] == global_step
+    if global_step:
+        np.testing.assert_array_equal(p.theta, box_theta)
+
+
+def test_plugin_ei_is_over_the_best_posterior_mean_not_the_best_noisy_mean():
+    # ten policies on a flat return of -100, one of them measured at -60 +- 20: a lucky batch
+    rng = np.random.default_rng(3)
+    X = rng.uniform(-1.0, 1.0, size=(10, 2))
+    means, sems = np.full(10, -100.0) + rng.normal(0.0, 1.0, 10), np.full(10, 1.0)
+    means[4], sems[4] = -60.0, 20.0
+    low, high = np.full(2, -1.0), np.full(2, 1.0)
+    plain = PolicyGP(low, high).fit(X, means, sems, np.random.default_rng(0))
+    plugin = PolicyGP(low, high).fit(X, means, sems, np.random.default_rng(0), plugin=True)
+    assert plain.mu + plain.sd * plain.best == pytest.approx(-60.0)
+    assert plugin.mu + plugin.sd * plugin.best == pytest.approx(np.max(plugin.predict(X)[0]), rel=1e-9)
+    assert plugin.mu + plugin.sd * plugin.best < -70.0  # the GP discounts the noisy batch
+    x = np.zeros((1, 2))
+    assert plugin.expected_improvement(x)[0] > plain.expected_improvement(x)[0]
 
 
 @pytest.mark.parametrize("explore_harm", [2, None])  # None: the default, no stop (since session 8)
@@ -644,6 +691,63 @@ def test_isps_final_policy_is_never_an_exploratory_step():
     final = sessions[0].final_result()
     assert final["diagnostics"]["global_step"] == 0.0
     assert final["calibration"]["n"] == 7
+
+
+def _cartpole_memory(thetas, n=8, seed=0):
+    return _memory("cartpole", thetas, n, seed)
+
+
+def test_covered_bound_is_u_hat_where_the_memory_covers_the_policy_and_counts_the_rest_at_the_worst_return():
+    theta0 = np.array([1.0, 2.0, 25.0, 4.0, 2.0])
+    mem = _cartpole_memory([theta0])
+    learner = TrustRegionISPSLearner(make("cartpole").policy, make_config("isps"), np.random.default_rng(0))
+    learner._prepare_search(mem)
+    far = theta0 + np.array([0.5, 0.5, 3.0, 0.5, -0.5])
+    u_cov, se, coverage, u_hat = learner.covered_bound(mem, np.vstack([theta0, far]))
+    assert coverage[0] == pytest.approx(1.0, rel=1e-12)  # the only policy: every weight is 1
+    assert u_cov[0] == pytest.approx(u_hat[0], rel=1e-12)
+    # brute force at the far theta: the mean of the raw weights, and the mix with the worst return -2 L
+    log_w = learner.search.estimator(mem).log_weights(far)
+    c = float(np.mean(np.exp(log_w)))
+    assert 0.0 < c < 1.0
+    assert coverage[1] == pytest.approx(c, rel=1e-9)
+    L = mem.arrays().rewards.shape[1]
+    assert u_cov[1] == pytest.approx(c * u_hat[1] + (1.0 - c) * (-2.0 * L), rel=1e-9)
+    assert u_cov[1] < u_hat[1]
+
+
+def test_recommend_coverage_changes_nothing_where_no_reward_bound_is_known():
+    mem = _lqr_memory([THETA0, THETA0 + 0.05, THETA0 - 0.05])
+    plain = TrustRegionISPSLearner(TB.policy, make_config("isps"), np.random.default_rng(0))
+    covered = TrustRegionISPSLearner(TB.policy, make_config("isps", recommend_coverage=True), np.random.default_rng(0))
+    p = covered.recommend(mem)
+    np.testing.assert_array_equal(p.theta, plain.recommend(mem).theta)  # LQR: U_cov = U_hat, the local answer wins
+    assert p.diagnostics["recommend_past_policy"] == 0.0
+
+
+@pytest.mark.parametrize("coverage_local, expect_past", [(0.3, True), (1.0, False)])
+def test_recommend_coverage_hands_over_the_best_covered_policy(monkeypatch, coverage_local, expect_past):
+    thetas = [np.array([1.0, 2.0, 25.0, 4.0, 2.0]), np.array([1.2, 2.2, 26.0, 4.2, 1.8])]
+    mem = _cartpole_memory(thetas)
+    learner = TrustRegionISPSLearner(make("cartpole").policy, make_config("isps", recommend_coverage=True),
+                                     np.random.default_rng(0))
+    worst = -2.0 * mem.arrays().rewards.shape[1]
+
+    def fake(memory, cands):  # the local answer claims -10, the past policies -50 and -40, all with se 1
+        u_hat, cov = np.array([-10.0, -50.0, -40.0]), np.array([coverage_local, 1.0, 1.0])
+        c = np.minimum(cov, 1.0)
+        assert cands.shape == (3, 5)
+        np.testing.assert_array_equal(cands[1:], mem.policy_thetas)
+        return c * u_hat + (1 - c) * worst, np.ones(3), cov, u_hat
+
+    monkeypatch.setattr(learner, "covered_bound", fake)
+    p = learner.recommend(mem)
+    assert p.diagnostics["recommend_past_policy"] == float(expect_past)
+    if expect_past:  # 0.3 * -10 + 0.7 * worst is far below -40: the second past policy
+        np.testing.assert_array_equal(p.theta, thetas[1])
+        assert p.diagnostics["predicted"] == -40.0 and p.diagnostics["coverage"] == 1.0
+    else:
+        assert p.diagnostics["predicted"] == -10.0
 
 
 # -- bo ------------------------------------------------------------------------------------------

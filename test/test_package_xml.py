@@ -30,7 +30,8 @@ DECLARED = {
 #: imported, but without a rosdep key: installed by the README's pip line (and setup.py)
 PYPI_ONLY = {"rosbags", "cma", "mujoco", "skopt"}
 #: our own top-level packages and test helpers
-LOCAL = {"isps_ros", "sim_nodes", "toy", "gym_policies", "test_learners", "test_reliability", "conftest", "isps_targets", "isps_paired"}
+LOCAL = {"isps_ros", "sim_nodes", "toy", "gym_policies", "test_learners", "test_reliability", "conftest", "isps_targets", "isps_paired",
+         "isps_handover"}
 
 
 def _imports():

@@ -130,3 +130,20 @@ def test_return_upper_bound_bounds_every_reward_and_needs_no_instance(name):
         assert np.all(ro.rewards[ro.mask] <= bound)  # so every return is <= bound
         assert np.all(ro.returns <= bound)
     assert return_upper_bound("gym:Pendulum-v1") is None and return_upper_bound(None) is None
+
+
+@pytest.mark.parametrize("name, expected", [("lqr", None), ("cartpole", -2.0), ("mountain_car", -1.0),
+                                            ("acrobot", -2.0)])
+def test_step_reward_lower_bound_bounds_every_reward_and_is_reached(name, expected):
+    from isps_ros.testbeds import step_reward_lower_bound
+    from isps_ros.testbeds.pool import initial_policy_pool
+
+    assert step_reward_lower_bound(name) == make(name).step_reward_lower_bound == expected
+    assert step_reward_lower_bound("gym:Pendulum-v1") is None and step_reward_lower_bound(None) is None
+    if expected is None:  # LQR: the quadratic cost is unbounded
+        return
+    rng = np.random.default_rng(4)
+    rewards = np.concatenate([make(name).rollout(theta, 4, rng).rewards.ravel()
+                              for theta in [THETAS[name], *initial_policy_pool(name, n=4, seed=2)]])
+    assert np.all(rewards >= expected)
+    assert np.any(rewards == expected)  # the bound is tight: a failing (or, mountain car, searching) step earns it

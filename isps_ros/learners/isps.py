@@ -119,9 +119,16 @@ the local step is taken (diagnostic ``gp_safe_empty``), and a pending replicatio
 the next global step.
 
 The final policy (:meth:`recommend`, what the run hands over) is never a global step: it
-is the local search's best lower bound.  The trust region's state is in every proposal's
-diagnostics, hence in the progress messages of a bag; :meth:`restore` takes it back on
-resume.  The global step's random numbers come from ``np.random.default_rng([seed, J])``
+is the local search's best lower bound, or with ``recommend_coverage`` (off) the best of that
+answer and the past policies by a bound that also counts the trajectories the memory does not
+cover (:meth:`TrustRegionISPSLearner.covered_bound`).  The self-normalised estimate spreads a
+policy's whole probability over the trials in memory, and the trials whose weight vanishes away
+from the policies that ran them are the long excursions from equilibrium -- the falls: on
+acrobot, within one past policy, a falling trial's log weight at the final policy lies thousands
+of nats below a balancing one's (``bench/isps_missing_mass.py``), so U_hat is about 0 even at
+final policies whose fresh mean is -250 (docs/results.md, session 16).  The trust region's state
+is in every proposal's diagnostics, hence in the progress messages of a bag; :meth:`restore`
+takes it back on resume.  The global step's random numbers come from ``np.random.default_rng([seed, J])``
 (J = policies in memory), so given the memory and that state a proposal is deterministic.
 
 This module never imports rclpy.
@@ -138,7 +145,7 @@ from isps_ros.learners.base import Learner, Proposal
 from isps_ros.policies import Policy
 from isps_ros.surrogate import PolicyGP, search_box
 from isps_ros.search import ESSSearch, SearchConfig
-from isps_ros.testbeds import return_upper_bound
+from isps_ros.testbeds import return_upper_bound, step_reward_lower_bound
 from isps_ros.trial import TrialMemory
 
 
@@ -211,6 +218,18 @@ class ISPSConfig(SearchConfig):
     #: the GP's at the first policy minus this fraction of its distance to the return's upper bound
     #: (SafeOpt; 0: no safe set, nor where no bound is known)
     gp_safe_fraction: float = 0.5
+    #: where the EI gate refuses the region's global step, search the whole box (its safe set) as well, and take
+    #: that step if it passes the gate (a run stuck on a plateau after a small improvement: cartpole)
+    gp_escape: bool = False
+    #: the GP's expected improvement is over its best posterior mean at the past policies (plug-in EI) instead
+    #: of their best observed mean, which with 10-trial batches is an upward-biased pick
+    gp_plugin: bool = False
+
+    #: the final policy (recommend) is the best of the local search's answer and the past policies by
+    #: U_cov - lcb_lambda * se, U_cov counting the share of each one's trajectories that the memory does not
+    #: cover at the worst return (see TrustRegionISPSLearner.covered_bound; no effect where the testbed
+    #: declares no step_reward_lower_bound)
+    recommend_coverage: bool = False
 
     #: step direction in the trust region: "natural" (F^-1 g, F the trajectory Fisher information at the
     #: ascent's start; first trial step on the KL boundary) or "gradient" (steepest ascent in parameter units)
@@ -440,9 +459,15 @@ class TrustRegionISPSLearner(Learner):
         harm_stop = 0 < self.config.explore_harm <= self.harm
         if not gain >= self.config.explore_below * se0 and memory.n_trials >= 2 and not harm_stop:
             theta, predicted, ei, rep = self._global_step(memory)
+            gated = self.gated(improved)
+            escape = 0.0
+            if self.config.gp_escape and gated and (theta is None or ei < self.config.explore_ei * se0):
+                t2, p2, ei2, _ = self._global_step(memory, region=self.config.gp_region_max)
+                if t2 is not None and ei2 >= self.config.explore_ei * se0:
+                    theta, predicted, ei, rep, escape = t2, p2, ei2, None, 1.0
+            d["gp_escape"] = escape
             d.update({"gp_predicted": predicted, "gp_ei": ei, "improved": float(improved),
                       "gp_safe_empty": float(theta is None)})  # nothing safe in the region: the local step
-            gated = self.gated(improved)
             if theta is not None and ((not gated and ei > 0) or (gated and ei >= self.config.explore_ei * se0)):
                 _, means, sems = self.policy_means(memory)
                 b = int(np.argmax(means))
@@ -472,7 +497,58 @@ class TrustRegionISPSLearner(Learner):
         d = result.diagnostics()
         d.update({"lcb": float(result.objective), "tr_radius": self.radius, "global_step": 0.0,
                   "predicted": float(result.u_hat)})
-        return Proposal(result.theta, self.config.trials_per_iteration, d)
+        theta = result.theta
+        if self.config.recommend_coverage and memory.n_trials:
+            cands = np.vstack([np.asarray(result.theta, float)[None], memory.policy_thetas])
+            u_cov, se, coverage, u_hat = self.covered_bound(memory, cands)
+            k = int(np.argmax(u_cov - self.config.lcb_lambda * se))  # ties: the local answer
+            theta = cands[k]
+            d.update({"coverage": float(coverage[k]), "u_cov": float(u_cov[k]), "coverage_local": float(coverage[0]),
+                      "recommend_past_policy": float(k > 0), "predicted": float(u_hat[k])})
+        return Proposal(theta, self.config.trials_per_iteration, d)
+
+    def covered_bound(self, memory: TrialMemory, thetas: np.ndarray):
+        """U_cov(theta): U_hat with the share of theta's trajectories the memory does not cover at the worst return.
+
+        The self-normalised estimate spreads all of pi_theta's probability over the trajectories
+        in memory.  The mean raw importance weight c(theta) = (1/N) sum_i w_i(theta), w_i the
+        ratio to the mixture of past policies (eq. 5.1), has expectation 1; far from the data it
+        falls below 1 because trajectories theta would produce are missing, and those are the
+        ones whose likelihood ratio moves most with theta: long excursions from the equilibrium,
+        the falls.  So with c~ = min(1, c),
+
+            U_cov(theta) = c~ U_hat(theta) + (1 - c~) R_worst,
+
+        R_worst = b sum_{t < L} gamma^t, b the testbed's ``step_reward_lower_bound`` and L the
+        memory's reward length; U_cov = U_hat where no bound is known.  Shift- and
+        scale-equivariant like U_hat, with b shifted and scaled as the rewards are.  c is
+        computed in log space (logsumexp).
+
+        Parameters
+        ----------
+        memory : TrialMemory
+        thetas : ndarray, shape (K, n)
+
+        Returns
+        -------
+        u_cov, se, coverage, u_hat : ndarray, shape (K,)
+            U_cov, the search's standard error of U_hat, c(theta) and U_hat.
+        """
+        est = self.search.estimator(memory)
+        thetas = np.atleast_2d(np.asarray(thetas, float))
+        u_hat, se = np.empty(len(thetas)), np.empty(len(thetas))
+        for k, theta in enumerate(thetas):  # one at a time: the baseline's buffers grow with K x T x N
+            e = est.evaluate(theta)
+            u_hat[k], se[k] = e.u_hat[0], e.se[0]
+        log_w = est.log_weights(thetas)  # (K, N)
+        coverage = np.exp(special.logsumexp(log_w, axis=1) - np.log(log_w.shape[1]))
+        b = step_reward_lower_bound(memory.testbed)
+        if b is None:
+            return u_hat, se, coverage, u_hat
+        L = memory.arrays().rewards.shape[1]
+        worst = float(b * np.sum(self.config.gamma ** np.arange(L)))
+        c = np.minimum(coverage, 1.0)
+        return c * u_hat + (1.0 - c) * worst, se, coverage, u_hat
 
     def _prepare_search(self, memory: TrialMemory) -> bool:
         """Hand the search the trust region's radius and the standard error for the run's state (se_form*).
@@ -553,7 +629,7 @@ class TrustRegionISPSLearner(Learner):
                     self._replicate = True
                 self.region, self._failures = max(self.region / 2, cfg.gp_region_min), 0
 
-    def _global_step(self, memory: TrialMemory):
+    def _global_step(self, memory: TrialMemory, region: float | None = None):
         """Largest expected improvement under a GP over the policies' mean returns, near the incumbent.
 
         Returns the theta (n,) -- None when nothing in the region is safe (``gp_safe_fraction``)
@@ -567,11 +643,11 @@ class TrustRegionISPSLearner(Learner):
         low, high = search_box(cfg.box_scale, memory.testbed, thetas[0])
         low, high = np.minimum(low, thetas.min(axis=0)), np.maximum(high, thetas.max(axis=0))
         rng = np.random.default_rng([self.seed, len(thetas)])
-        gp = PolicyGP(low, high).fit(thetas, means, sems, rng)
+        gp = PolicyGP(low, high).fit(thetas, means, sems, rng, plugin=cfg.gp_plugin)
         gp_means = gp.predict(thetas)[0]
         b = incumbent_index(gp_means, means, sems, cfg.tr_z)
         incumbent = thetas[b]
-        half = 0.5 * self.region * (high - low)
+        half = 0.5 * (self.region if region is None else region) * (high - low)
         safe = None
         bound = return_upper_bound(memory.testbed)
         if cfg.gp_safe_fraction and bound is not None:

@@ -80,11 +80,25 @@ def return_upper_bound(name) -> float | None:
     None for a ``gym:<id>`` name, an unknown one or None (a robot's memory without a
     registered testbed): no bound is known.  Needs no testbed instance.
     """
+    return _declared(name, "return_upper_bound")
+
+
+def step_reward_lower_bound(name) -> float | None:
+    """The lower bound on a step's reward that testbed ``name`` declares (:attr:`Testbed.step_reward_lower_bound`).
+
+    None where none is known, as for :func:`return_upper_bound`.  Needs no testbed instance.
+    """
+    return _declared(name, "step_reward_lower_bound")
+
+
+def _declared(name, attribute: str):
+    """A class attribute of registered testbed ``name``, None for any other name."""
     if name not in _REGISTRY:
         return None
     module, cls = _REGISTRY[name]
-    return getattr(import_module(module), cls).return_upper_bound
+    return getattr(getattr(import_module(module), cls), attribute)
 
 
 __all__ = ["TESTBEDS", "GYM_OPTIONS", "GymOptions", "check_name", "is_gym_name", "make", "return_upper_bound",
+           "step_reward_lower_bound",
            "testbed_options", "Testbed", "Rollout"]

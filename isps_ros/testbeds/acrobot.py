@@ -304,6 +304,7 @@ class AcrobotTestbed(Testbed):
 
     name = "acrobot"
     return_upper_bound = 0.0  # every reward is <= 0
+    step_reward_lower_bound = FAIL_REWARD  # a balanced step earns -(1 - h/2)^2 >= -0.5625 (h >= 0.5)
     state_names = ("theta1", "theta1_dot", "theta2", "theta2_dot")
     action_names = ("u",)
 

@@ -100,6 +100,10 @@ class Testbed(ABC):
         An upper bound on the return, None where none is known.  The four paper testbeds
         have rewards <= 0, so 0; ``isps`` uses it to tell a real improvement from a tiny
         one (:attr:`~isps_ros.learners.isps.ISPSConfig.improve_fraction`).
+    step_reward_lower_bound : float or None
+        A lower bound on every step's reward, None where none is known (LQR's quadratic
+        cost is unbounded).  ``isps`` counts the trajectories of a policy that the memory
+        does not cover at it (:attr:`~isps_ros.learners.isps.ISPSConfig.recommend_coverage`).
     """
 
     name: str
@@ -109,6 +113,7 @@ class Testbed(ABC):
     action_names: tuple[str, ...]
     worst_return: float
     return_upper_bound: float | None = None
+    step_reward_lower_bound: float | None = None
 
     @abstractmethod
     def rollout(self, theta: np.ndarray, n_trials: int, rng: np.random.Generator) -> Rollout:

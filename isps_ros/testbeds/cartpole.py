@@ -181,6 +181,7 @@ class CartpoleTestbed(Testbed):
 
     name = "cartpole"
     return_upper_bound = 0.0  # every reward is <= 0
+    step_reward_lower_bound = FAIL_REWARD  # a balanced step earns 0 or -1
     state_names = ("x", "x_dot", "theta", "theta_dot")
     action_names = ("u",)
 

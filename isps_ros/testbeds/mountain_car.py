@@ -180,6 +180,7 @@ class MountainCarTestbed(Testbed):
 
     name = "mountain_car"
     return_upper_bound = 0.0  # every reward is <= 0
+    step_reward_lower_bound = STEP_REWARD  # 0 once the target is reached
     state_names = ("x", "x_dot", "f")
     action_names = ("u",)
 
