@@ -20,11 +20,15 @@ runs), and the runs whose final policy is below the initial one, or below the la
 beyond 2 standard errors of that run's difference.  Then the final policy of every other
 algorithm of the directory (``bo``: its best batch, as ``gp_minimize`` returns; ``cmaes``:
 its mean; the search and gradient learners: their next step), on ``--fresh`` fresh trials of
-the same generator, and isps - X over the same (initial policy, seed) runs.
+the same generator, and isps - X over the same (initial policy, seed) runs.  ``--compare DIR
+...`` adds the runs of other grid directories as further algorithms, their ``isps`` runs as
+``isps@<DIR name>``: the same fresh trials (common random numbers), so isps - isps@base is a
+paired comparison of two learners' final policies.
 
     python bench/isps_handover.py --out runs/base15h
     python bench/isps_handover.py --out runs/base15h --testbed acrobot --fresh 200
     python bench/isps_handover.py --out runs/base15h --testbed cartpole --runs     # and run by run
+    python bench/isps_handover.py --out runs/cov --compare runs/base15h            # against another grid's runs
 """
 from __future__ import annotations
 
@@ -101,14 +105,30 @@ def handover_row(tb: str, ms: list[dict]) -> str:
             f"{v['best'].mean():.4g} | {cells[0][0]} | {cells[1][0]} | {cells[0][1]} | {cells[1][1]} |")
 
 
+def files_by_algorithm(dirs: list[Path], own: Path, testbed: str | None = None) -> dict:
+    """Run CSVs of ``dirs`` by algorithm ({alg: [path]} for one ``testbed``, else {(testbed, alg): [path]});
+    the isps runs of a directory other than ``own`` are labelled isps@<its name>."""
+    out: dict = {}
+    for d in dirs:
+        for f in sorted(d.glob(f"{testbed or '*'}__*.csv")):
+            tb, alg = f.name.split("__")[:2]
+            if alg == "isps" and d.resolve() != own.resolve():
+                alg = f"isps@{d.name}"
+            out.setdefault(alg if testbed else (tb, alg), []).append(f)
+    return out
+
+
 def main(argv=None) -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--out", default="runs/reproduce", help="a grid directory")
     ap.add_argument("--testbed", nargs="+", default=["lqr", "cartpole", "mountain_car", "acrobot"])
     ap.add_argument("--fresh", type=int, default=500, help="fresh trials of the initial and of each final policy")
     ap.add_argument("--runs", action="store_true", help="also every run's final policies, one line per run")
+    ap.add_argument("--compare", nargs="+", default=[], metavar="DIR",
+                    help="also the runs of these grid directories (their isps runs as isps@<DIR name>)")
     a = ap.parse_args(argv)
     out = Path(a.out)
+    others = files_by_algorithm([Path(d) for d in a.compare], own=out)
     print(f"fresh trials: {a.fresh} of the initial and of each final policy, {a.fresh // WINDOW} of each of the last "
           f"{WINDOW} run (LQR: closed form)\n")
     print("| testbed | runs | initial | last 5 run | final (handed over) | best batch's policy | final - initial | "
@@ -126,12 +146,16 @@ def main(argv=None) -> None:
     finals = {}  # (testbed, algorithm) -> {run: final policy's mean}
     for tb, ms in isps.items():
         mine = finals[tb, "isps"] = {m["run"]: m["final"][0] for m in ms}
-        algs = sorted({f.name.split("__")[1] for f in out.glob(f"{tb}__*.csv")} - {"isps"})
+        by_alg = files_by_algorithm([out], own=out, testbed=tb)
+        for (t, alg), fs in others.items():
+            if t == tb:
+                by_alg.setdefault(alg, []).extend(fs)
+        by_alg.pop("isps", None)
         mine_all = np.array(list(mine.values()))
         print(f"| {tb} | isps | {len(ms)} | {mine_all.mean():.4g} ± {sem(mine_all):.2g} | | |")
-        for alg in algs:
+        for alg in sorted(by_alg):
             theirs = finals[tb, alg] = {m["run"]: m["final"][0] for m in (
-                measure(f, a.fresh, final_only=True) for f in sorted(out.glob(f"{tb}__{alg}__*.csv")))}
+                measure(f, a.fresh, final_only=True) for f in sorted(by_alg[alg]))}
             both = sorted(set(mine) & set(theirs))
             d = np.array([mine[r] - theirs[r] for r in both])
             t = np.array(list(theirs.values()))
