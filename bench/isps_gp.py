@@ -1,0 +1,61 @@
+"""The GP an ``isps`` run's global step fits, at one iteration: why its expected improvement is what it is.
+
+Re-runs a grid run in process for ``--iterations`` iterations (the grid's simulator seed; set
+``OPENBLAS_NUM_THREADS=1`` to reproduce the grid's run byte for byte), fits the global step's
+GP on the memory the way :meth:`~isps_ros.learners.isps.TrustRegionISPSLearner._global_step`
+does (same box, same generator), and prints its hyperparameters (length scales in box
+widths, their bounds 0.01..10), the best observed mean return and its standard error, the
+GP's best posterior mean at the past policies, and over ``--points`` uniform points of the
+whole box the largest posterior mean, the median and largest posterior sd and the largest
+expected improvement (return units).
+
+    OPENBLAS_NUM_THREADS=1 python bench/isps_gp.py --testbed cartpole --policy 6 --seed 1 --iterations 35
+"""
+from __future__ import annotations
+
+import argparse
+import json
+
+import numpy as np
+
+from isps_ros.experiment import run_metadata
+from isps_ros.learners import make_config
+from isps_ros.runner import run_in_process
+from isps_ros.surrogate import PolicyGP, search_box
+
+
+def main(argv=None) -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--testbed", default="cartpole")
+    ap.add_argument("--policy", type=int, default=0)
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--iterations", type=int, default=35)
+    ap.add_argument("--points", type=int, default=20000)
+    ap.add_argument("--overrides", default="{}", help="JSON object of isps config overrides")
+    a = ap.parse_args(argv)
+    overrides = json.loads(a.overrides)
+    meta = run_metadata(a.testbed, "isps", a.policy, a.seed, a.iterations, 10, overrides, None, None)
+    sessions: list = []
+    run_in_process(a.testbed, "isps", iterations=a.iterations, trials_per_iteration=10, seed=a.seed,
+                   sim_seed=meta["sim_seed"], config=make_config("isps", trials_per_iteration=10, **overrides),
+                   per_trial=False, initial_policy=a.policy, theta0=meta["theta0"], session_out=sessions)
+    learner, memory = sessions[0].learner, sessions[0].memory
+    thetas, means, sems = learner.policy_means(memory)
+    low, high = search_box(learner.config.box_scale, memory.testbed, thetas[0])
+    low, high = np.minimum(low, thetas.min(axis=0)), np.maximum(high, thetas.max(axis=0))
+    gp = PolicyGP(low, high).fit(thetas, means, sems, np.random.default_rng([learner.seed, len(thetas)]))
+    b = int(np.argmax(means))
+    at_data = gp.predict(thetas)[0]
+    pts = low + (high - low) * np.random.default_rng(0).random((a.points, low.size))
+    m, s = gp.predict(pts)
+    ei = gp.sd * gp.expected_improvement(pts)
+    print(f"{a.testbed} policy {a.policy} seed {a.seed}, after {a.iterations} iterations: {len(thetas)} policies")
+    print(f"length scales (box widths): {np.array2string(gp.lengths, precision=3)}; signal sd "
+          f"{gp.sd * np.sqrt(gp.signal):.4g}; noise sd {gp.sd * np.sqrt(gp.noise):.4g}")
+    print(f"best observed mean {means[b]:.4g} +- {sems[b]:.3g}; best posterior mean at the policies {at_data.max():.4g}")
+    print(f"over {a.points} points of the box: largest posterior mean {m.max():.4g}, posterior sd median "
+          f"{np.median(s):.4g} / largest {s.max():.4g}, largest expected improvement {ei.max():.3g}")
+
+
+if __name__ == "__main__":
+    main()
