@@ -18,9 +18,8 @@ import json
 
 import numpy as np
 
-from isps_ros.experiment import run_metadata
-from isps_ros.learners import make_config
-from isps_ros.runner import run_in_process
+from isps_missing_mass import rerun
+
 from isps_ros.surrogate import PolicyGP, search_box
 
 
@@ -33,13 +32,7 @@ def main(argv=None) -> None:
     ap.add_argument("--points", type=int, default=20000)
     ap.add_argument("--overrides", default="{}", help="JSON object of isps config overrides")
     a = ap.parse_args(argv)
-    overrides = json.loads(a.overrides)
-    meta = run_metadata(a.testbed, "isps", a.policy, a.seed, a.iterations, 10, overrides, None, None)
-    sessions: list = []
-    run_in_process(a.testbed, "isps", iterations=a.iterations, trials_per_iteration=10, seed=a.seed,
-                   sim_seed=meta["sim_seed"], config=make_config("isps", trials_per_iteration=10, **overrides),
-                   per_trial=False, initial_policy=a.policy, theta0=meta["theta0"], session_out=sessions)
-    learner, memory = sessions[0].learner, sessions[0].memory
+    memory, _, learner = rerun(a.testbed, a.policy, a.seed, a.iterations, json.loads(a.overrides))
     thetas, means, sems = learner.policy_means(memory)
     low, high = search_box(learner.config.box_scale, memory.testbed, thetas[0])
     low, high = np.minimum(low, thetas.min(axis=0)), np.maximum(high, thetas.max(axis=0))
@@ -52,7 +45,8 @@ def main(argv=None) -> None:
     print(f"{a.testbed} policy {a.policy} seed {a.seed}, after {a.iterations} iterations: {len(thetas)} policies")
     print(f"length scales (box widths): {np.array2string(gp.lengths, precision=3)}; signal sd "
           f"{gp.sd * np.sqrt(gp.signal):.4g}; noise sd {gp.sd * np.sqrt(gp.noise):.4g}")
-    print(f"best observed mean {means[b]:.4g} +- {sems[b]:.3g}; best posterior mean at the policies {at_data.max():.4g}")
+    print(f"best observed mean {means[b]:.4g} +- {sems[b]:.3g}; "
+          f"best posterior mean at the policies {at_data.max():.4g}")
     print(f"over {a.points} points of the box: largest posterior mean {m.max():.4g}, posterior sd median "
           f"{np.median(s):.4g} / largest {s.max():.4g}, largest expected improvement {ei.max():.3g}")
 

@@ -43,13 +43,16 @@ def fresh_mean(testbed: str, theta: np.ndarray, n: int, run: tuple[int, int]) ->
     return float(final_returns(testbed, theta, n, run).mean())
 
 
-def rerun(testbed: str, policy: int, seed: int):
-    """The grid's ``isps`` run (50 x 10 trials): its memory, final policy (n,) and learner."""
-    meta = run_metadata(testbed, "isps", policy, seed, 50, 10, {}, None, None)
+def rerun(testbed: str, policy: int, seed: int, iterations: int = 50, overrides: dict | None = None):
+    """The grid's ``isps`` run (``iterations`` x 10 trials; ``overrides`` of its config): its memory, final
+    policy (n,) and learner."""
+    overrides = overrides or {}
+    meta = run_metadata(testbed, "isps", policy, seed, iterations, 10, overrides, None, None)
     sessions: list = []
-    reports = run_in_process(testbed, "isps", iterations=50, trials_per_iteration=10, seed=seed,
-                             sim_seed=meta["sim_seed"], config=make_config("isps", trials_per_iteration=10),
-                             per_trial=False, initial_policy=policy, theta0=meta["theta0"], session_out=sessions)
+    config = make_config("isps", trials_per_iteration=10, **overrides)
+    reports = run_in_process(testbed, "isps", iterations=iterations, trials_per_iteration=10, seed=seed,
+                             sim_seed=meta["sim_seed"], config=config, per_trial=False, initial_policy=policy,
+                             theta0=meta["theta0"], session_out=sessions)
     return sessions[0].memory, np.asarray(reports[-1].next_theta, float), sessions[0].learner
 
 

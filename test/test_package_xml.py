@@ -31,7 +31,7 @@ DECLARED = {
 PYPI_ONLY = {"rosbags", "cma", "mujoco", "skopt"}
 #: our own top-level packages and test helpers
 LOCAL = {"isps_ros", "sim_nodes", "toy", "gym_policies", "test_learners", "test_reliability", "conftest", "isps_targets", "isps_paired",
-         "isps_handover"}
+         "isps_handover", "isps_missing_mass"}
 
 
 def _imports():
