@@ -148,8 +148,9 @@ def main(argv=None) -> None:
         mine = finals[tb, "isps"] = {m["run"]: m["final"][0] for m in ms}
         by_alg = files_by_algorithm([out], own=out, testbed=tb)
         for (t, alg), fs in others.items():
-            if t == tb:
-                by_alg.setdefault(alg, []).extend(fs)
+            if t == tb:  # a run already in the directory (the same file name) is measured once
+                have = {f.name for f in by_alg.get(alg, [])}
+                by_alg.setdefault(alg, []).extend(f for f in fs if f.name not in have)
         by_alg.pop("isps", None)
         mine_all = np.array(list(mine.values()))
         print(f"| {tb} | isps | {len(ms)} | {mine_all.mean():.4g} ± {sem(mine_all):.2g} | | |")

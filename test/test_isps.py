@@ -746,6 +746,7 @@ def test_recommend_coverage_hands_over_the_best_covered_policy(monkeypatch, cove
     if expect_past:  # 0.3 * -10 + 0.7 * worst is far below -40: the second past policy
         np.testing.assert_array_equal(p.theta, thetas[1])
         assert p.diagnostics["predicted"] == -40.0 and p.diagnostics["coverage"] == 1.0
+        assert p.diagnostics["lcb"] == -41.0  # the bound of the policy handed over: -40 - 1 s.e.
     else:
         assert p.diagnostics["predicted"] == -10.0
 

@@ -501,10 +501,12 @@ class TrustRegionISPSLearner(Learner):
         if self.config.recommend_coverage and memory.n_trials:
             cands = np.vstack([np.asarray(result.theta, float)[None], memory.policy_thetas])
             u_cov, se, coverage, u_hat = self.covered_bound(memory, cands)
-            k = int(np.argmax(u_cov - self.config.lcb_lambda * se))  # ties: the local answer
+            score = u_cov - self.config.lcb_lambda * se
+            k = int(np.argmax(score))  # ties: the local answer
             theta = cands[k]
-            d.update({"coverage": float(coverage[k]), "u_cov": float(u_cov[k]), "coverage_local": float(coverage[0]),
-                      "recommend_past_policy": float(k > 0), "predicted": float(u_hat[k])})
+            d.update({"lcb": float(score[k]), "coverage": float(coverage[k]), "u_cov": float(u_cov[k]),
+                      "coverage_local": float(coverage[0]), "recommend_past_policy": float(k > 0),
+                      "predicted": float(u_hat[k])})
         return Proposal(theta, self.config.trials_per_iteration, d)
 
     def covered_bound(self, memory: TrialMemory, thetas: np.ndarray):
