@@ -1,4 +1,4 @@
-"""Where an ``isps`` run's final policy is optimistic: which trials its importance weights keep (docs/results.md).
+r"""Where an ``isps`` run's final policy is optimistic: which trials its importance weights keep (docs/results.md).
 
 Re-runs grid runs in process (the grid's simulator seed, one BLAS thread: the grid's run
 byte for byte) and, at each run's final policy theta_f (what :meth:`recommend` hands over)
@@ -18,10 +18,13 @@ on the run's whole memory, prints
   from selecting theta_f on the trials' own noise, the held-out estimate would not share it.
 
     OPENBLAS_NUM_THREADS=1 python bench/isps_missing_mass.py --testbed acrobot --run 2 5 --run 8 7
+    OPENBLAS_NUM_THREADS=1 python bench/isps_missing_mass.py --testbed cartpole --run 6 1 \
+        --overrides '{"gp_escape": false}'
 """
 from __future__ import annotations
 
 import argparse
+import json
 
 import numpy as np
 from scipy.special import logsumexp
@@ -102,12 +105,14 @@ def main(argv=None) -> None:
     ap.add_argument("--testbed", default="acrobot")
     ap.add_argument("--run", nargs=2, type=int, action="append", metavar=("POLICY", "SEED"), required=True)
     ap.add_argument("--fresh", type=int, default=300)
+    ap.add_argument("--overrides", default="{}", help="JSON object of isps config overrides")
     args = ap.parse_args(argv)
+    overrides = json.loads(args.overrides)
     print("| run | fresh mean | U_hat (se, ESS) | low trials: share of trials / of weight | log w gap, low - other "
           "(median over policies) | mean raw w | held out: fresh mean / U_hat on the other half |")
     print("|---|---|---|---|---|---|---|")
     for policy, seed in args.run:
-        memory, theta, learner = rerun(args.testbed, policy, seed)
+        memory, theta, learner = rerun(args.testbed, policy, seed, overrides=overrides)
         s = weight_split(learner, memory, theta)
         truth = fresh_mean(args.testbed, theta, args.fresh, (policy, seed))
         ho = "; ".join(f"{fresh_mean(args.testbed, t, args.fresh, (policy, seed)):.4g} / {u:.4g}"

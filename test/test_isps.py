@@ -21,6 +21,7 @@ from isps_ros.session import calibration
 from isps_ros.surrogate import PolicyGP, search_box
 from isps_ros.testbeds import make
 from isps_ros.testbeds.lqr import lqr_expected_return, lqr_theta
+from isps_ros.testbeds.pool import initial_policy_pool
 from isps_ros.trial import TrialMemory
 from toy import POLICY, memory_from
 
@@ -325,11 +326,11 @@ def test_global_step_gate(monkeypatch, gate, improved, ei, global_step):
 @pytest.mark.parametrize("escape, box_ei, global_step", [
     (True, 1e3, 1.0),    # the region's EI fails the gate, the whole box's passes it: the box's step
     (True, 1e-30, 0.0),  # neither passes: the local step
-    (False, 1e3, 0.0),   # off (the default): the region alone decides
+    (False, 1e3, 0.0),   # off: the region alone decides
 ])
 def test_gp_escape_searches_the_whole_box_where_the_gate_refuses_the_region(monkeypatch, escape, box_ei, global_step):
     mem = _lqr_memory([THETA0])
-    cfg = make_config("isps", explore_ei=0.01, explore_below=1e9, gp_escape=escape)
+    cfg = make_config("isps", explore_ei=0.01, explore_below=1e9, gp_escape=escape, gp_escape_below=1.0)  # any best
     learner = TrustRegionISPSLearner(TB.policy, cfg, np.random.default_rng(0))
     region_theta, box_theta = np.array(THETA0, float) + 0.1, np.array(THETA0, float) - 3.0
     calls = []
@@ -346,6 +347,33 @@ def test_gp_escape_searches_the_whole_box_where_the_gate_refuses_the_region(monk
     assert p.diagnostics["gp_escape"] == global_step
     if global_step:
         np.testing.assert_array_equal(p.theta, box_theta)
+
+
+@pytest.mark.parametrize("offset, allowed", [(+0.01, True), (-0.01, False)])
+def test_gp_escape_below_escapes_only_while_the_best_mean_is_low_in_the_return_range(offset, allowed):
+    mem = _memory("cartpole", [initial_policy_pool("cartpole")[6]], 10, seed=3)
+    R = mem.returns()
+    worst, upper = -2.0 * 200, 0.0  # cartpole: -2 a step at worst over 200 steps, 0 at best
+    f = (R.mean() - worst) / (upper - worst) + offset  # the best (only) policy's mean sits just below / above
+    learner = TrustRegionISPSLearner(make("cartpole").policy, make_config("isps", gp_escape=True, gp_escape_below=f),
+                                     np.random.default_rng(0))
+    assert learner.worst_return(mem) == worst
+    assert learner.escape_allowed(mem) is allowed
+
+
+def test_gp_escape_below_never_escapes_where_no_bound_is_known(monkeypatch):
+    mem = _lqr_memory([THETA0])
+    for f, allowed in ((1.0, True), (0.999, False)):  # LQR declares no step reward bound
+        cfg = make_config("isps", explore_ei=0.01, explore_below=1e9, gp_escape=True, gp_escape_below=f)
+        learner = TrustRegionISPSLearner(TB.policy, cfg, np.random.default_rng(0))
+        box_theta = np.array(THETA0, float) - 3.0
+        monkeypatch.setattr(learner, "_global_step", lambda m, region=None: (
+            (np.array(THETA0, float) + 0.1, -1.0, 0.0, None) if region is None else (box_theta, -2.0, 1e3, None)))
+        monkeypatch.setattr(learner, "improved", lambda m: True)
+        assert learner.escape_allowed(mem) is allowed
+        assert learner.propose(mem).diagnostics["gp_escape"] == float(allowed)
+    with pytest.raises(ValueError, match="gp_escape_below"):
+        make_config("isps", gp_escape_below=1.5)
 
 
 def test_plugin_ei_is_over_the_best_posterior_mean_not_the_best_noisy_mean():

@@ -118,6 +118,16 @@ upper bound is known (``gym:<id>``) there is no safe set; where nothing in the r
 the local step is taken (diagnostic ``gp_safe_empty``), and a pending replication waits for
 the next global step.
 
+A run that has improved but whose best is still poor escapes the region (``gp_escape``,
+session 17): where the gate refuses the region's global step, the whole box's safe set is
+searched as well, and its step is taken if it passes the gate -- but only while the best past
+mean lies in the bottom ``gp_escape_below`` (three quarters) of the return's range, from the
+worst return (``step_reward_lower_bound`` times the horizon) to the upper bound.  Cartpole's
+runs that balance the pole with the cart far from the target (about -180 of [-400, 0]) used to
+refine that plateau to the end while box-wide Bayesian optimisation found the better region;
+a good run (acrobot's best batches near 0, LQR with no known bound) never escapes, so the
+escape cannot send it to the box's unstable or falling policies (diagnostic ``gp_escape``).
+
 The final policy (:meth:`recommend`, what the run hands over) is never a global step: it
 is the local search's best lower bound, or with ``recommend_coverage`` (off) the best of that
 answer and the past policies by a bound that also counts the trajectories the memory does not
@@ -219,8 +229,14 @@ class ISPSConfig(SearchConfig):
     #: (SafeOpt; 0: no safe set, nor where no bound is known)
     gp_safe_fraction: float = 0.5
     #: where the EI gate refuses the region's global step, search the whole box (its safe set) as well, and take
-    #: that step if it passes the gate (a run stuck on a plateau after a small improvement: cartpole)
-    gp_escape: bool = False
+    #: that step if it passes the gate (a run stuck on a plateau after a small improvement: cartpole), while
+    #: gp_escape_below allows it
+    gp_escape: bool = True
+    #: ... only while the best past policy's mean lies below R_worst + gp_escape_below (U_max - R_worst), the
+    #: return's range from the testbed's bounds (step_reward_lower_bound times the horizon, return_upper_bound):
+    #: a run whose best is still in the bottom of the range keeps searching the whole box, one whose best is
+    #: good refines it (1: at any best, also where no bound is known; below 1 no escape where none is known)
+    gp_escape_below: float = 0.75
     #: the GP's expected improvement is over its best posterior mean at the past policies (plug-in EI) instead
     #: of their best observed mean, which with 10-trial batches is an upward-biased pick
     gp_plugin: bool = False
@@ -269,6 +285,8 @@ class ISPSConfig(SearchConfig):
             raise ValueError(f"gp_safe_fraction must be finite and >= 0, got {self.gp_safe_fraction!r}")
         if not 0 <= self.explore_ei < np.inf:
             raise ValueError(f"explore_ei must be finite and >= 0, got {self.explore_ei!r}")
+        if not 0 <= self.gp_escape_below <= 1:
+            raise ValueError(f"gp_escape_below must lie in [0, 1], got {self.gp_escape_below!r}")
         if not 0 <= self.improve_fraction < 1:
             raise ValueError(f"improve_fraction must lie in [0, 1), got {self.improve_fraction!r}")
 
@@ -461,7 +479,8 @@ class TrustRegionISPSLearner(Learner):
             theta, predicted, ei, rep = self._global_step(memory)
             gated = self.gated(improved)
             escape = 0.0
-            if self.config.gp_escape and gated and (theta is None or ei < self.config.explore_ei * se0):
+            if (self.config.gp_escape and gated and (theta is None or ei < self.config.explore_ei * se0)
+                    and self.escape_allowed(memory)):
                 t2, p2, ei2, _ = self._global_step(memory, region=self.config.gp_region_max)
                 if t2 is not None and ei2 >= self.config.explore_ei * se0:
                     theta, predicted, ei, rep, escape = t2, p2, ei2, None, 1.0
@@ -544,13 +563,32 @@ class TrustRegionISPSLearner(Learner):
             u_hat[k], se[k] = e.u_hat[0], e.se[0]
         log_w = est.log_weights(thetas)  # (K, N)
         coverage = np.exp(special.logsumexp(log_w, axis=1) - np.log(log_w.shape[1]))
-        b = step_reward_lower_bound(memory.testbed)
-        if b is None:
+        worst = self.worst_return(memory)
+        if worst is None:
             return u_hat, se, coverage, u_hat
-        L = memory.arrays().rewards.shape[1]
-        worst = float(b * np.sum(self.config.gamma ** np.arange(L)))
         c = np.minimum(coverage, 1.0)
         return c * u_hat + (1.0 - c) * worst, se, coverage, u_hat
+
+    def worst_return(self, memory: TrialMemory) -> float | None:
+        """R_worst = b sum_{t < L} gamma^t: the testbed's ``step_reward_lower_bound`` b over the memory's reward
+        length L; None where no bound is known."""
+        b = step_reward_lower_bound(memory.testbed)
+        if b is None:
+            return None
+        L = memory.arrays().rewards.shape[1]
+        return float(b * np.sum(self.config.gamma ** np.arange(L)))
+
+    def escape_allowed(self, memory: TrialMemory) -> bool:
+        """May ``gp_escape`` search the whole box: is the best past mean below R_worst + ``gp_escape_below``
+        (U_max - R_worst)?  Always with ``gp_escape_below`` 1; never, below 1, where a bound is unknown."""
+        f = self.config.gp_escape_below
+        if f >= 1:
+            return True
+        worst, upper = self.worst_return(memory), return_upper_bound(memory.testbed)
+        if worst is None or upper is None:
+            return False
+        _, means, _ = self.policy_means(memory)
+        return bool(np.max(means) < worst + f * (upper - worst))
 
     def _prepare_search(self, memory: TrialMemory) -> bool:
         """Hand the search the trust region's radius and the standard error for the run's state (se_form*).
