@@ -15,6 +15,7 @@ import pytest
 
 from isps_ros.estimators import EstimatorConfig, ReturnEstimator
 from isps_ros.learners import make_config, make_learner
+from isps_ros.learners import isps as isps_module
 from isps_ros.learners.isps import PessimisticSearch, TrustRegionISPSLearner, incumbent_index
 from isps_ros.runner import run_in_process
 from isps_ros.session import calibration
@@ -349,12 +350,18 @@ def test_gp_escape_searches_the_whole_box_where_the_gate_refuses_the_region(monk
         np.testing.assert_array_equal(p.theta, box_theta)
 
 
-@pytest.mark.parametrize("offset, allowed", [(+0.01, True), (-0.01, False)])
-def test_gp_escape_below_escapes_only_while_the_best_mean_is_low_in_the_return_range(offset, allowed):
-    mem = _memory("cartpole", [initial_policy_pool("cartpole")[6]], 10, seed=3)
-    R = mem.returns()
-    worst, upper = -2.0 * 200, 0.0  # cartpole: -2 a step at worst over 200 steps, 0 at best
-    f = (R.mean() - worst) / (upper - worst) + offset  # the best (only) policy's mean sits just below / above
+@pytest.mark.parametrize("upper", [0.0, 50.0])
+@pytest.mark.parametrize("offset, allowed", [(+0.002, True), (-0.002, False)])
+def test_gp_escape_below_escapes_only_while_the_best_mean_is_low_in_the_return_range(monkeypatch, upper, offset,
+                                                                                      allowed):
+    pool = initial_policy_pool("cartpole")
+    mem = _memory("cartpole", [pool[0], pool[6], pool[3]], 10, seed=3)
+    means = [mem.returns()[mem.arrays().policy_index == j].mean() for j in range(3)]
+    best = max(means)
+    assert best - max(means[0], means[-1]) > 5  # the best is neither the first nor the last policy
+    monkeypatch.setattr(isps_module, "return_upper_bound", lambda name: upper)  # cartpole's is 0: also test U_max
+    worst = -2.0 * 200  # cartpole: -2 a step at worst over 200 steps
+    f = (best - worst) / (upper - worst) + offset  # the best mean sits 1 return unit below / above the threshold
     learner = TrustRegionISPSLearner(make("cartpole").policy, make_config("isps", gp_escape=True, gp_escape_below=f),
                                      np.random.default_rng(0))
     assert learner.worst_return(mem) == worst
@@ -372,8 +379,9 @@ def test_gp_escape_below_never_escapes_where_no_bound_is_known(monkeypatch):
         monkeypatch.setattr(learner, "improved", lambda m: True)
         assert learner.escape_allowed(mem) is allowed
         assert learner.propose(mem).diagnostics["gp_escape"] == float(allowed)
-    with pytest.raises(ValueError, match="gp_escape_below"):
-        make_config("isps", gp_escape_below=1.5)
+    for bad in (1.5, -0.1, float("nan")):
+        with pytest.raises(ValueError, match="gp_escape_below"):
+            make_config("isps", gp_escape_below=bad)
 
 
 def test_plugin_ei_is_over_the_best_posterior_mean_not_the_best_noisy_mean():
