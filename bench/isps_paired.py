@@ -14,6 +14,7 @@ policies run at iterations 16-20.
     python bench/isps_paired.py --base runs/old_isps5 runs/fresh_s5 --variant runs/v_sepd runs/fresh_sepd
     python bench/isps_paired.py --base runs/v_harm0 runs/base69 --variant runs/v_seimp --seed 2 3 4 5 6 7 8 9
     python bench/isps_paired.py --base runs/base13 --variant runs/v_cap --fresh 500 [--policy 2 4 6 8 9]
+    python bench/isps_paired.py --base runs/base15h --variant runs/esc --runs     # where each run first differs
 
 With ``--fresh N`` (not LQR) each paired run of both sets is also checked on fresh trials, as
 ``bench/isps_targets.py --fresh`` does (N of the initial policy, N/5 of each of the last 5
@@ -75,6 +76,9 @@ def main(argv=None) -> None:
     ap.add_argument("--variant", nargs="+", required=True)
     ap.add_argument("--seed", type=int, nargs="+", help="only the runs of these learner seeds (default all)")
     ap.add_argument("--policy", type=int, nargs="+", help="only the runs from these pool policies (default all)")
+    ap.add_argument("--runs", action="store_true",
+                    help="also every run that differs: the first iteration whose mean differs, the best batch mean "
+                         "before it, and the last-5 mean of both")
     ap.add_argument("--fresh", type=int, default=0,
                     help="also check every paired run (not LQR) on this many fresh trials of its start (0: no)")
     args = ap.parse_args(argv)
@@ -92,6 +96,8 @@ def main(argv=None) -> None:
                   f"variant - base {d.mean():+.4g} ± {se:.3g}, variant better in {int(np.sum(d > 0))}/{d.size}")
         changed = sum(not same_run(base[n], var[n]) for n in names)
         print(f"{tb}: {changed} of {len(names)} runs differ between base and variant")
+        if args.runs:
+            print_divergence(tb, names, base, var, key)
         for label, sets in (("base", base), ("variant", var)):
             g = [gp_steps(sets[n]) for n in names]
             line = (f"{tb} {label}: GP steps per run {np.mean([x.sum() for x in g]):.1f} "
@@ -104,6 +110,18 @@ def main(argv=None) -> None:
             print(line)
         if args.fresh and tb != "lqr":
             print_fresh(tb, names, base, var, args.fresh)
+
+
+def print_divergence(tb: str, names: list[str], base: dict, var: dict, key: str) -> None:
+    """``--runs``: per run whose returns differ, where they first do and the best batch mean before that."""
+    for n in names:
+        a, b = ([float(r[key]) for r in rows] for rows in (base[n], var[n]))
+        k = next((i for i, (x, y) in enumerate(zip(a, b)) if x != y), None)
+        if k is None:
+            continue
+        print(f"{tb} {n.split('__', 2)[2][:-4].replace('__', ' ')}: differs from iteration {k + 1}, best batch before it "
+              f"{max(a[:k]):.4g}; last {WINDOW} base {np.mean(a[-WINDOW:]):.4g}, variant {np.mean(b[-WINDOW:]):.4g} "
+              f"({np.mean(b[-WINDOW:]) - np.mean(a[-WINDOW:]):+.4g})")
 
 
 def print_fresh(tb: str, names: list[str], base: dict, var: dict, n: int) -> None:

@@ -102,8 +102,10 @@ class Testbed(ABC):
         one (:attr:`~isps_ros.learners.isps.ISPSConfig.improve_fraction`).
     step_reward_lower_bound : float or None
         A lower bound on every step's reward, None where none is known (LQR's quadratic
-        cost is unbounded).  ``isps`` counts the trajectories of a policy that the memory
-        does not cover at it (:attr:`~isps_ros.learners.isps.ISPSConfig.recommend_coverage`).
+        cost is unbounded).  ``isps`` escapes to the whole box only while its best mean is low in
+        the return's range this bound gives (:attr:`~isps_ros.learners.isps.ISPSConfig.gp_escape_below`),
+        and can count the trajectories of a policy that the memory does not cover at it
+        (:attr:`~isps_ros.learners.isps.ISPSConfig.recommend_coverage`).
     """
 
     name: str
