@@ -324,26 +324,30 @@ def test_global_step_gate(monkeypatch, gate, improved, ei, global_step):
     assert p.diagnostics["improved"] == float(improved)
 
 
+@pytest.mark.parametrize("plugin", [False, True])
 @pytest.mark.parametrize("escape, box_ei, global_step", [
     (True, 1e3, 1.0),    # the region's EI fails the gate, the whole box's passes it: the box's step
     (True, 1e-30, 0.0),  # neither passes: the local step
     (False, 1e3, 0.0),   # off: the region alone decides
 ])
-def test_gp_escape_searches_the_whole_box_where_the_gate_refuses_the_region(monkeypatch, escape, box_ei, global_step):
+def test_gp_escape_searches_the_whole_box_where_the_gate_refuses_the_region(monkeypatch, escape, box_ei, global_step,
+                                                                             plugin):
     mem = _lqr_memory([THETA0])
-    cfg = make_config("isps", explore_ei=0.01, explore_below=1e9, gp_escape=escape, gp_escape_below=1.0)  # any best
+    cfg = make_config("isps", explore_ei=0.01, explore_below=1e9, gp_escape=escape, gp_escape_below=1.0,  # any best
+                      gp_escape_plugin=plugin)
     learner = TrustRegionISPSLearner(TB.policy, cfg, np.random.default_rng(0))
     region_theta, box_theta = np.array(THETA0, float) + 0.1, np.array(THETA0, float) - 3.0
     calls = []
 
-    def fake_global_step(m, region=None):
-        calls.append(region)
+    def fake_global_step(m, region=None, plugin=None):
+        calls.append((region, plugin))
         return (region_theta, -1.0, 0.0, None) if region is None else (box_theta, -2.0, box_ei, None)
 
     monkeypatch.setattr(learner, "_global_step", fake_global_step)
     monkeypatch.setattr(learner, "improved", lambda m: True)
     p = learner.propose(mem)
-    assert calls == ([None, cfg.gp_region_max] if escape else [None])
+    # the region's step uses the configured EI (gp_plugin), the escape plug-in EI with gp_escape_plugin
+    assert calls == ([(None, None), (cfg.gp_region_max, plugin)] if escape else [(None, None)])
     assert p.diagnostics["global_step"] == global_step
     assert p.diagnostics["gp_escape"] == global_step
     if global_step:
@@ -374,7 +378,7 @@ def test_gp_escape_below_never_escapes_where_no_bound_is_known(monkeypatch):
         cfg = make_config("isps", explore_ei=0.01, explore_below=1e9, gp_escape=True, gp_escape_below=f)
         learner = TrustRegionISPSLearner(TB.policy, cfg, np.random.default_rng(0))
         box_theta = np.array(THETA0, float) - 3.0
-        monkeypatch.setattr(learner, "_global_step", lambda m, region=None: (
+        monkeypatch.setattr(learner, "_global_step", lambda m, region=None, plugin=None: (
             (np.array(THETA0, float) + 0.1, -1.0, 0.0, None) if region is None else (box_theta, -2.0, 1e3, None)))
         monkeypatch.setattr(learner, "improved", lambda m: True)
         assert learner.escape_allowed(mem) is allowed
@@ -382,6 +386,26 @@ def test_gp_escape_below_never_escapes_where_no_bound_is_known(monkeypatch):
     for bad in (1.5, -0.1, float("nan")):
         with pytest.raises(ValueError, match="gp_escape_below"):
             make_config("isps", gp_escape_below=bad)
+
+
+@pytest.mark.parametrize("gp_plugin, plugin, expect", [(False, None, False), (True, None, True), (False, True, True),
+                                                     (True, False, False)])
+def test_global_step_fits_plugin_ei_as_asked(monkeypatch, gp_plugin, plugin, expect):
+    # the region's step follows gp_plugin; the escape passes its own choice (gp_escape_plugin), which wins
+    mem = _lqr_memory([THETA0, lqr_theta(-0.5, 0.3), lqr_theta(-0.3, 0.4)])
+    learner = TrustRegionISPSLearner(TB.policy, make_config("isps", gp_plugin=gp_plugin), np.random.default_rng(0))
+    seen, real_fit = [], PolicyGP.fit
+
+    def spy(gp, *a, plugin=False):
+        seen.append(plugin)
+        return real_fit(gp, *a, plugin=plugin)
+
+    monkeypatch.setattr(PolicyGP, "fit", spy)
+    theta, predicted, ei, _ = learner._global_step(mem, region=1.0, plugin=plugin)
+    assert seen == [expect]
+    gp = real_fit(PolicyGP(*search_box(2.0, "lqr", THETA0)), *learner.policy_means(mem)[:3],
+                  np.random.default_rng([learner.seed, 3]), plugin=expect)
+    assert ei == pytest.approx(gp.sd * gp.expected_improvement(theta[None])[0], rel=1e-9)
 
 
 def test_plugin_ei_is_over_the_best_posterior_mean_not_the_best_noisy_mean():

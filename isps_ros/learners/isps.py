@@ -240,6 +240,9 @@ class ISPSConfig(SearchConfig):
     #: the GP's expected improvement is over its best posterior mean at the past policies (plug-in EI) instead
     #: of their best observed mean, which with 10-trial batches is an upward-biased pick
     gp_plugin: bool = False
+    #: the escape's expected improvement (gp_escape) is plug-in EI, over the GP's best posterior mean at the past
+    #: policies: where the GP reads the best batch as a lucky one, EI over that batch vanishes across the box
+    gp_escape_plugin: bool = False
 
     #: the final policy (recommend) is the best of the local search's answer and the past policies by
     #: U_cov - lcb_lambda * se, U_cov counting the share of each one's trajectories that the memory does not
@@ -481,7 +484,8 @@ class TrustRegionISPSLearner(Learner):
             escape = 0.0
             if (self.config.gp_escape and gated and (theta is None or ei < self.config.explore_ei * se0)
                     and self.escape_allowed(memory)):
-                t2, p2, ei2, _ = self._global_step(memory, region=self.config.gp_region_max)
+                t2, p2, ei2, _ = self._global_step(memory, region=self.config.gp_region_max,
+                                                   plugin=self.config.gp_plugin or self.config.gp_escape_plugin)
                 if t2 is not None and ei2 >= self.config.explore_ei * se0:
                     theta, predicted, ei, rep, escape = t2, p2, ei2, None, 1.0
             d["gp_escape"] = escape
@@ -669,21 +673,23 @@ class TrustRegionISPSLearner(Learner):
                     self._replicate = True
                 self.region, self._failures = max(self.region / 2, cfg.gp_region_min), 0
 
-    def _global_step(self, memory: TrialMemory, region: float | None = None):
+    def _global_step(self, memory: TrialMemory, region: float | None = None, plugin: bool | None = None):
         """Largest expected improvement under a GP over the policies' mean returns, near the incumbent.
 
         Returns the theta (n,) -- None when nothing in the region is safe (``gp_safe_fraction``)
         -- the GP's predicted mean return there, its expected
         improvement over the best mean so far (return units), and -- when a replication is
         pending (``gp_replicate``) and the incumbent has only one batch -- the incumbent's
-        theta (n,) and its GP mean, else None.
+        theta (n,) and its GP mean, else None.  ``region`` replaces the region's side (a fraction of
+        the box), ``plugin`` the config's ``gp_plugin`` (plug-in EI; the escape passes
+        ``gp_plugin or gp_escape_plugin``).
         """
         cfg = self.config
         thetas, means, sems = self.policy_means(memory)
         low, high = search_box(cfg.box_scale, memory.testbed, thetas[0])
         low, high = np.minimum(low, thetas.min(axis=0)), np.maximum(high, thetas.max(axis=0))
         rng = np.random.default_rng([self.seed, len(thetas)])
-        gp = PolicyGP(low, high).fit(thetas, means, sems, rng, plugin=cfg.gp_plugin)
+        gp = PolicyGP(low, high).fit(thetas, means, sems, rng, plugin=cfg.gp_plugin if plugin is None else plugin)
         gp_means = gp.predict(thetas)[0]
         b = incumbent_index(gp_means, means, sems, cfg.tr_z)
         incumbent = thetas[b]
