@@ -408,6 +408,33 @@ def test_global_step_fits_plugin_ei_as_asked(monkeypatch, gp_plugin, plugin, exp
     assert ei == pytest.approx(gp.sd * gp.expected_improvement(theta[None])[0], rel=1e-9)
 
 
+@pytest.mark.parametrize("df0", [0.0, 9.0, 30.0])
+def test_policy_means_moderate_each_batch_variance_towards_the_median(df0):
+    pool = initial_policy_pool("cartpole")
+    tb, rng = make("cartpole"), np.random.default_rng(3)
+    mem = TrialMemory("cartpole", tb.policy.n_params)
+    for k, (j, n) in enumerate([(0, 10), (6, 10), (3, 10), (6, 10), (8, 1)]):  # the last policy has one trial
+        th = np.asarray(pool[j], float)
+        mem.extend(tb.rollout(th, n, rng).to_trials(th, "cartpole", f"p{k}", [f"p{k}/{i}" for i in range(n)]))
+    learner = TrustRegionISPSLearner(make("cartpole").policy, make_config("isps", batch_noise_prior_df=df0),
+                                     np.random.default_rng(0))
+    thetas, means, sems = learner.policy_means(mem)
+    R, idx = mem.returns(), mem.arrays().policy_index
+    groups = [R[idx == j] for j in range(5)]
+    s2 = np.array([np.var(g, ddof=1) for g in groups[:4]])
+    assert np.ptp(s2) > 0.5 * np.median(s2)  # the batches' variances differ: the test can see the shrinkage
+    np.testing.assert_allclose(means, [g.mean() for g in groups], rtol=1e-12)
+    if df0 == 0:  # each batch's own variance; the single trial gets the pooled one
+        np.testing.assert_allclose(sems[:4], np.sqrt(s2 / 10), rtol=1e-12)
+        np.testing.assert_allclose(sems[4], np.sqrt(np.mean(s2)), rtol=1e-12)
+        return
+    s0 = np.median(s2)
+    np.testing.assert_allclose(sems[:4], np.sqrt((df0 * s0 + 9 * s2) / (df0 + 9) / 10), rtol=1e-12)
+    np.testing.assert_allclose(sems[4], np.sqrt(s0), rtol=1e-12)
+    with pytest.raises(ValueError, match="batch_noise_prior_df"):
+        make_config("isps", batch_noise_prior_df=-1.0)
+
+
 def test_plugin_ei_is_over_the_best_posterior_mean_not_the_best_noisy_mean():
     # ten policies on a flat return of -100, one of them measured at -60 +- 20: a lucky batch
     rng = np.random.default_rng(3)

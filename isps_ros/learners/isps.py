@@ -243,6 +243,11 @@ class ISPSConfig(SearchConfig):
     #: the escape's expected improvement (gp_escape) is plug-in EI, over the GP's best posterior mean at the past
     #: policies: where the GP reads the best batch as a lucky one, EI over that batch vanishes across the box
     gp_escape_plugin: bool = False
+    #: the standard error of each past policy's mean (policy_means: "improved", the GP's noise, the region's
+    #: beats and harm) shrinks its batch's within variance towards the median of the policies' within variances
+    #: with this many prior degrees of freedom (moderated variances, Smyth 2004), so that a batch whose 10
+    #: trials happened to agree (acrobot: none fell) is not read as exact; 0: each batch's own variance
+    batch_noise_prior_df: float = 0.0
 
     #: the final policy (recommend) is the best of the local search's answer and the past policies by
     #: U_cov - lcb_lambda * se, U_cov counting the share of each one's trajectories that the memory does not
@@ -290,6 +295,8 @@ class ISPSConfig(SearchConfig):
             raise ValueError(f"explore_ei must be finite and >= 0, got {self.explore_ei!r}")
         if not 0 <= self.gp_escape_below <= 1:
             raise ValueError(f"gp_escape_below must lie in [0, 1], got {self.gp_escape_below!r}")
+        if not 0 <= self.batch_noise_prior_df < np.inf:
+            raise ValueError(f"batch_noise_prior_df must be finite and >= 0, got {self.batch_noise_prior_df!r}")
         if not 0 <= self.improve_fraction < 1:
             raise ValueError(f"improve_fraction must lie in [0, 1), got {self.improve_fraction!r}")
 
@@ -631,7 +638,12 @@ class TrustRegionISPSLearner(Learner):
         return self.config.explore_gate == "always" or improved
 
     def policy_means(self, memory: TrialMemory) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """Every past policy's theta (J, n), mean return (J,) and its standard error (J,)."""
+        """Every past policy's theta (J, n), mean return (J,) and its standard error (J,).
+
+        The standard error is sqrt(s^2 / n) from the policy's n trials, s^2 their within variance (n = 1: the
+        pooled one); with ``batch_noise_prior_df`` d > 0, s^2 is moderated to (d s0^2 + (n - 1) s^2) / (d + n - 1),
+        s0^2 the median within variance of the policies with n > 1 (a policy with n = 1 gets s0^2).
+        """
         R = memory.returns(self.config.gamma)
         idx = memory.arrays().policy_index
         J = len(memory.policies)
@@ -640,6 +652,10 @@ class TrustRegionISPSLearner(Learner):
         var = np.bincount(idx, weights=(R - mean[idx]) ** 2, minlength=J) / np.maximum(n - 1, 1)
         pooled = float(np.sum(var * np.maximum(n - 1, 0)) / max(np.sum(np.maximum(n - 1, 0)), 1))
         var = np.where(n > 1, var, pooled)
+        df0 = self.config.batch_noise_prior_df
+        if df0 > 0 and np.any(n > 1):  # moderated: (df0 s0^2 + (n - 1) s^2) / (df0 + n - 1), s0^2 the median
+            dof = np.maximum(n - 1, 0)
+            var = (df0 * float(np.median(var[n > 1])) + dof * np.where(n > 1, var, 0.0)) / (df0 + dof)
         keep = n > 0
         return memory.policy_thetas[keep], mean[keep], np.sqrt(var[keep] / n[keep])
 
