@@ -14,6 +14,10 @@ every ``isps`` run of a grid directory this measures, on fresh trials:
 * the policy of the run's best batch (``--fresh`` trials; generator ``[20261222, policy,
   seed]``): what a user who keeps the best-looking policy run would get.  LQR: every value
   is the closed form instead.
+* with ``--incumbent``, the GP step's incumbent at the end of the run: the past policy of the
+  best GP mean capped at its own mean + tr_z s.e. (:func:`~isps_ros.learners.isps.incumbent_index`,
+  the GP refitted from the CSV's batches by the run's learner, seed and config), a policy that
+  was run, on the final policy's fresh trials (common random numbers).
 
 and prints per testbed the means, final - initial and final - last 5 (mean ± s.e. over the
 runs), and the runs whose final policy is below the initial one, or below the last 5,
@@ -29,6 +33,7 @@ paired comparison of two learners' final policies.
     python bench/isps_handover.py --out runs/base15h --testbed acrobot --fresh 200
     python bench/isps_handover.py --out runs/base15h --testbed cartpole --runs     # and run by run
     python bench/isps_handover.py --out runs/cov --compare runs/base15h            # against another grid's runs
+    python bench/isps_handover.py --out runs/oos17 --testbed cartpole --incumbent  # and the GP's incumbent
 """
 from __future__ import annotations
 
@@ -42,7 +47,11 @@ import numpy as np
 from isps_ros import testbeds
 from isps_ros.experiment import read_run
 from isps_ros.testbeds.lqr import lqr_expected_return
+from isps_runs import FIELDS, _Memory, _Replay, policy_means
 from isps_targets import WINDOW, fresh_returns
+
+from isps_ros.learners import make_config
+from isps_ros.learners.isps import incumbent_index
 
 
 def final_returns(testbed: str, theta: np.ndarray, n: int, run: tuple[int, int], key: int = 20261221) -> np.ndarray:
@@ -67,12 +76,28 @@ def mean_se(R: np.ndarray) -> tuple[float, float]:
     return float(R.mean()), sem(R)
 
 
-def measure(path: Path, n: int, final_only: bool = False) -> dict:
+def gp_incumbent(rows: list[dict], meta: dict) -> np.ndarray:
+    """The GP step's incumbent after the run's last batch, shape (n,): its learner (seed, config) refits the GP
+    on the policies' means rebuilt from the CSV (``bench/isps_runs.py``)."""
+    cfg = make_config("isps", **{k: v for k, v in meta["config"].items() if k in FIELDS})
+    learner = _Replay(testbeds.make(meta["testbed"]).policy, cfg, np.random.default_rng(meta["seed"]))
+    gp, thetas, means, sems, _ = learner.fit_gp(_Memory(meta["testbed"], policy_means(rows)))
+    return thetas[incumbent_index(gp.predict(thetas)[0], means, sems, cfg.tr_z)]
+
+
+def measure(path: Path, n: int, final_only: bool = False, incumbent: bool = False) -> dict:
     """One run: fresh (LQR: closed-form) mean and s.e. of its final policy and, unless ``final_only``, of its
-    initial policy and of its last WINDOW policies run."""
+    initial policy and of its last WINDOW policies run; with ``incumbent`` also of the GP's incumbent
+    (:func:`gp_incumbent`, on the final policy's generator)."""
     rows, meta = read_run(path)
     final = final_policy(path)
     testbed, run = meta["testbed"], (meta["initial_policy"], meta["seed"])
+    if incumbent:
+        out = measure(path, n, final_only)
+        theta = gp_incumbent(rows, meta)
+        out["incumbent"] = ((float(lqr_expected_return(theta)), 0.0) if testbed == "lqr"
+                            else mean_se(final_returns(testbed, theta, n, run)))
+        return out
     names = sorted((c for c in rows[0] if c.startswith("theta_")), key=lambda c: int(c.split("_")[1]))
     best = np.array([rows[int(np.argmax([r["mean_return"] for r in rows]))][c] for c in names])  # its best batch
     if testbed == "lqr":
@@ -124,6 +149,8 @@ def main(argv=None) -> None:
     ap.add_argument("--testbed", nargs="+", default=["lqr", "cartpole", "mountain_car", "acrobot"])
     ap.add_argument("--fresh", type=int, default=500, help="fresh trials of the initial and of each final policy")
     ap.add_argument("--runs", action="store_true", help="also every run's final policies, one line per run")
+    ap.add_argument("--incumbent", action="store_true",
+                    help="also the GP's incumbent at the end of each isps run, against its final policy")
     ap.add_argument("--compare", nargs="+", default=[], metavar="DIR",
                     help="also the runs of these grid directories (their isps runs as isps@<DIR name>)")
     a = ap.parse_args(argv)
@@ -138,8 +165,18 @@ def main(argv=None) -> None:
     for tb in a.testbed:
         files = sorted(out.glob(f"{tb}__isps__*.csv"))
         if files:
-            isps[tb] = [measure(f, a.fresh) for f in files]
+            isps[tb] = [measure(f, a.fresh, incumbent=a.incumbent) for f in files]
             print(handover_row(tb, isps[tb]))
+    if a.incumbent:
+        print("\nthe GP's incumbent (a policy run) against the final policy, on the same fresh trials\n")
+        print("| testbed | runs | final | GP incumbent | incumbent - final | incumbent better in | incumbent below initial "
+              "(2 s.e.) |\n|---|---|---|---|---|---|---|")
+        for tb, ms in isps.items():
+            f, g = (np.array([m[k][0] for m in ms]) for k in ("final", "incumbent"))
+            below = [m["run"] for m in ms if m["incumbent"][0] - m["start"][0] < -2 * np.hypot(m["incumbent"][1],
+                                                                                               m["start"][1])]
+            print(f"| {tb} | {len(ms)} | {f.mean():.4g} | {g.mean():.4g} ± {sem(g):.2g} | {np.mean(g - f):+.4g} ± "
+                  f"{sem(g - f):.2g} | {int(np.sum(g > f))}/{len(ms)} | {len(below)} |")
     print("\nfinal policies of every algorithm (mean ± s.e. over the runs; isps - X paired over the same runs)\n")
     print("| testbed | algorithm | runs | final policy | isps - X | isps better in |")
     print("|---|---|---|---|---|---|")

@@ -689,6 +689,22 @@ class TrustRegionISPSLearner(Learner):
                     self._replicate = True
                 self.region, self._failures = max(self.region / 2, cfg.gp_region_min), 0
 
+    def fit_gp(self, memory: TrialMemory, plugin: bool | None = None):
+        """The global step's GP over the past policies' mean returns (:meth:`policy_means`), in the search box
+        (:func:`~isps_ros.surrogate.search_box`, widened to hold every past policy).
+
+        Returns the fitted :class:`~isps_ros.surrogate.PolicyGP`, the policies' thetas (J, n), means (J,) and
+        standard errors (J,), and the generator, ``[seed, J]``, that fitted it and that the step goes on using.
+        ``plugin`` replaces the config's ``gp_plugin``.
+        """
+        cfg = self.config
+        thetas, means, sems = self.policy_means(memory)
+        low, high = search_box(cfg.box_scale, memory.testbed, thetas[0])
+        low, high = np.minimum(low, thetas.min(axis=0)), np.maximum(high, thetas.max(axis=0))
+        rng = np.random.default_rng([self.seed, len(thetas)])
+        gp = PolicyGP(low, high).fit(thetas, means, sems, rng, plugin=cfg.gp_plugin if plugin is None else plugin)
+        return gp, thetas, means, sems, rng
+
     def _global_step(self, memory: TrialMemory, region: float | None = None, plugin: bool | None = None):
         """Largest expected improvement under a GP over the policies' mean returns, near the incumbent.
 
@@ -701,11 +717,8 @@ class TrustRegionISPSLearner(Learner):
         ``gp_plugin or gp_escape_plugin``).
         """
         cfg = self.config
-        thetas, means, sems = self.policy_means(memory)
-        low, high = search_box(cfg.box_scale, memory.testbed, thetas[0])
-        low, high = np.minimum(low, thetas.min(axis=0)), np.maximum(high, thetas.max(axis=0))
-        rng = np.random.default_rng([self.seed, len(thetas)])
-        gp = PolicyGP(low, high).fit(thetas, means, sems, rng, plugin=cfg.gp_plugin if plugin is None else plugin)
+        gp, thetas, means, sems, rng = self.fit_gp(memory, plugin)
+        low, high = gp.low, gp.high
         gp_means = gp.predict(thetas)[0]
         b = incumbent_index(gp_means, means, sems, cfg.tr_z)
         incumbent = thetas[b]
