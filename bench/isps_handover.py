@@ -80,6 +80,8 @@ def gp_incumbent(rows: list[dict], meta: dict) -> np.ndarray:
     """The GP step's incumbent after the run's last batch, shape (n,): its learner (seed, config) refits the GP
     on the policies' means rebuilt from the CSV (``bench/isps_runs.py``)."""
     cfg = make_config("isps", **{k: v for k, v in meta["config"].items() if k in FIELDS})
+    if cfg.batch_noise_prior_df:  # the CSV's batch means cannot give the moderated variances
+        raise SystemExit("--incumbent: runs with batch_noise_prior_df > 0 are not supported")
     learner = _Replay(testbeds.make(meta["testbed"]).policy, cfg, np.random.default_rng(meta["seed"]))
     gp, thetas, means, sems, _ = learner.fit_gp(_Memory(meta["testbed"], policy_means(rows)))
     return thetas[incumbent_index(gp.predict(thetas)[0], means, sems, cfg.tr_z)]

@@ -324,17 +324,17 @@ def test_global_step_gate(monkeypatch, gate, improved, ei, global_step):
     assert p.diagnostics["improved"] == float(improved)
 
 
-@pytest.mark.parametrize("plugin", [False, True])
+@pytest.mark.parametrize("gp_plugin, plugin", [(False, False), (False, True), (True, False)])
 @pytest.mark.parametrize("escape, box_ei, global_step", [
     (True, 1e3, 1.0),    # the region's EI fails the gate, the whole box's passes it: the box's step
     (True, 1e-30, 0.0),  # neither passes: the local step
     (False, 1e3, 0.0),   # off: the region alone decides
 ])
 def test_gp_escape_searches_the_whole_box_where_the_gate_refuses_the_region(monkeypatch, escape, box_ei, global_step,
-                                                                             plugin):
+                                                                             gp_plugin, plugin):
     mem = _lqr_memory([THETA0])
     cfg = make_config("isps", explore_ei=0.01, explore_below=1e9, gp_escape=escape, gp_escape_below=1.0,  # any best
-                      gp_escape_plugin=plugin)
+                      gp_plugin=gp_plugin, gp_escape_plugin=plugin)
     learner = TrustRegionISPSLearner(TB.policy, cfg, np.random.default_rng(0))
     region_theta, box_theta = np.array(THETA0, float) + 0.1, np.array(THETA0, float) - 3.0
     calls = []
@@ -346,8 +346,8 @@ def test_gp_escape_searches_the_whole_box_where_the_gate_refuses_the_region(monk
     monkeypatch.setattr(learner, "_global_step", fake_global_step)
     monkeypatch.setattr(learner, "improved", lambda m: True)
     p = learner.propose(mem)
-    # the region's step uses the configured EI (gp_plugin), the escape plug-in EI with gp_escape_plugin
-    assert calls == ([(None, None), (cfg.gp_region_max, plugin)] if escape else [(None, None)])
+    # the region's step uses the configured EI (gp_plugin), the escape plug-in EI with either field
+    assert calls == ([(None, None), (cfg.gp_region_max, gp_plugin or plugin)] if escape else [(None, None)])
     assert p.diagnostics["global_step"] == global_step
     assert p.diagnostics["gp_escape"] == global_step
     if global_step:
@@ -391,7 +391,7 @@ def test_gp_escape_below_never_escapes_where_no_bound_is_known(monkeypatch):
 @pytest.mark.parametrize("gp_plugin, plugin, expect", [(False, None, False), (True, None, True), (False, True, True),
                                                      (True, False, False)])
 def test_global_step_fits_plugin_ei_as_asked(monkeypatch, gp_plugin, plugin, expect):
-    # the region's step follows gp_plugin; the escape passes its own choice (gp_escape_plugin), which wins
+    # with plugin None the fit follows gp_plugin; a given plugin (the escape's) replaces it
     mem = _lqr_memory([THETA0, lqr_theta(-0.5, 0.3), lqr_theta(-0.3, 0.4)])
     learner = TrustRegionISPSLearner(TB.policy, make_config("isps", gp_plugin=gp_plugin), np.random.default_rng(0))
     seen, real_fit = [], PolicyGP.fit

@@ -29,9 +29,9 @@ DECLARED = {
 }
 #: imported, but without a rosdep key: installed by the README's pip line (and setup.py)
 PYPI_ONLY = {"rosbags", "cma", "mujoco", "skopt"}
-#: our own top-level packages and test helpers
-LOCAL = {"isps_ros", "sim_nodes", "toy", "gym_policies", "test_learners", "test_reliability", "conftest", "isps_targets", "isps_paired",
-         "isps_handover", "isps_missing_mass"}
+#: our own top-level packages and test helpers, and the bench scripts, which import one another
+LOCAL = {"isps_ros", "sim_nodes", "toy", "gym_policies", "test_learners", "test_reliability", "conftest"} | {
+    p.stem for p in (ROOT / "bench").glob("*.py")}
 
 
 def _imports():

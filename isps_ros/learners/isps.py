@@ -244,9 +244,9 @@ class ISPSConfig(SearchConfig):
     #: policies: where the GP reads the best batch as a lucky one, EI over that batch vanishes across the box
     gp_escape_plugin: bool = False
     #: the standard error of each past policy's mean (policy_means: "improved", the GP's noise, the region's
-    #: beats and harm) shrinks its batch's within variance towards the median of the policies' within variances
-    #: with this many prior degrees of freedom (moderated variances, Smyth 2004), so that a batch whose 10
-    #: trials happened to agree (acrobot: none fell) is not read as exact; 0: each batch's own variance
+    #: beats and harm) shrinks the within variance of the policy's trials towards the median of the policies'
+    #: within variances with this many prior degrees of freedom (moderated variances, Smyth 2004), so that a
+    #: batch whose 10 trials happened to agree (acrobot: none fell) is not read as exact; 0: each policy's own
     batch_noise_prior_df: float = 0.0
 
     #: the final policy (recommend) is the best of the local search's answer and the past policies by
