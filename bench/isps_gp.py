@@ -2,8 +2,8 @@
 
 Re-runs a grid run in process for ``--iterations`` iterations (the grid's simulator seed; set
 ``OPENBLAS_NUM_THREADS=1`` to reproduce the grid's run byte for byte), fits the global step's
-GP on the memory the way :meth:`~isps_ros.learners.isps.TrustRegionISPSLearner._global_step`
-does (same box, same generator), and prints its hyperparameters (length scales in box
+GP on the memory with :meth:`~isps_ros.learners.isps.TrustRegionISPSLearner.fit_gp`, as the
+global step does (same box, same generator), and prints its hyperparameters (length scales in box
 widths, their bounds 0.01..10), the best observed mean return and its standard error, the
 GP's best posterior mean at the past policies, and over ``--points`` uniform points of the
 whole box the largest posterior mean, the median and largest posterior sd and the largest
@@ -20,7 +20,6 @@ import numpy as np
 
 from isps_missing_mass import rerun
 
-from isps_ros.surrogate import PolicyGP, search_box
 
 
 def main(argv=None) -> None:
@@ -33,10 +32,8 @@ def main(argv=None) -> None:
     ap.add_argument("--overrides", default="{}", help="JSON object of isps config overrides")
     a = ap.parse_args(argv)
     memory, _, learner = rerun(a.testbed, a.policy, a.seed, a.iterations, json.loads(a.overrides))
-    thetas, means, sems = learner.policy_means(memory)
-    low, high = search_box(learner.config.box_scale, memory.testbed, thetas[0])
-    low, high = np.minimum(low, thetas.min(axis=0)), np.maximum(high, thetas.max(axis=0))
-    gp = PolicyGP(low, high).fit(thetas, means, sems, np.random.default_rng([learner.seed, len(thetas)]))
+    gp, thetas, means, sems, _ = learner.fit_gp(memory)
+    low, high = gp.low, gp.high
     b = int(np.argmax(means))
     at_data = gp.predict(thetas)[0]
     pts = low + (high - low) * np.random.default_rng(0).random((a.points, low.size))
