@@ -92,14 +92,17 @@ def measure(path: Path, n: int, final_only: bool = False, incumbent: bool = Fals
     initial policy and of its last WINDOW policies run; with ``incumbent`` also of the GP's incumbent
     (:func:`gp_incumbent`, on the final policy's generator)."""
     rows, meta = read_run(path)
+    out = _measure(path, rows, meta, n, final_only)
+    if incumbent:
+        theta, testbed = gp_incumbent(rows, meta), meta["testbed"]
+        out["incumbent"] = ((float(lqr_expected_return(theta)), 0.0) if testbed == "lqr"
+                            else mean_se(final_returns(testbed, theta, n, out["run"])))
+    return out
+
+
+def _measure(path: Path, rows: list[dict], meta: dict, n: int, final_only: bool) -> dict:
     final = final_policy(path)
     testbed, run = meta["testbed"], (meta["initial_policy"], meta["seed"])
-    if incumbent:
-        out = measure(path, n, final_only)
-        theta = gp_incumbent(rows, meta)
-        out["incumbent"] = ((float(lqr_expected_return(theta)), 0.0) if testbed == "lqr"
-                            else mean_se(final_returns(testbed, theta, n, run)))
-        return out
     names = sorted((c for c in rows[0] if c.startswith("theta_")), key=lambda c: int(c.split("_")[1]))
     best = np.array([rows[int(np.argmax([r["mean_return"] for r in rows]))][c] for c in names])  # its best batch
     if testbed == "lqr":
