@@ -119,9 +119,10 @@ def print_divergence(tb: str, names: list[str], base: dict, var: dict, key: str)
         k = next((i for i, (x, y) in enumerate(zip(a, b)) if x != y), None)
         if k is None:
             continue
-        print(f"{tb} {n.split('__', 2)[2][:-4].replace('__', ' ')}: differs from iteration {k + 1}, best batch before it "
-              f"{max(a[:k]):.4g}; last {WINDOW} base {np.mean(a[-WINDOW:]):.4g}, variant {np.mean(b[-WINDOW:]):.4g} "
-              f"({np.mean(b[-WINDOW:]) - np.mean(a[-WINDOW:]):+.4g})")
+        run, best = n.split("__", 2)[2][:-4].replace("__", " "), max(a[:k], default=float("nan"))
+        last_a, last_b = np.mean(a[-WINDOW:]), np.mean(b[-WINDOW:])
+        print(f"{tb} {run}: differs from iteration {k + 1}, best batch before it {best:.4g}; last {WINDOW} base "
+              f"{last_a:.4g}, variant {last_b:.4g} ({last_b - last_a:+.4g})")
 
 
 def print_fresh(tb: str, names: list[str], base: dict, var: dict, n: int) -> None:
