@@ -276,6 +276,8 @@ def test_gp_safe_fraction_and_explore_ei_are_validated():
         for bad in (-0.1, float("nan"), float("inf")):
             with pytest.raises(ValueError, match=name):
                 make_config("isps", **{name: bad})
+    with pytest.raises(ValueError, match="gp_safe_reference"):
+        make_config("isps", gp_safe_reference="upper_bound")
 
 
 def test_improve_fraction_is_validated():
@@ -542,13 +544,44 @@ def test_an_exhausted_region_restarts_only_in_a_run_still_at_its_start(monkeypat
         assert learner.region == pytest.approx(cfg.gp_region_max) and not learner._replicate
 
 
-@pytest.mark.parametrize("testbed, fraction, expect_safe", [("lqr", 0.5, True), ("lqr", 0.0, False),
-                                                            ("no-such-testbed", 0.5, False)])
-def test_global_step_searches_the_safe_set_relative_to_the_first_policy(monkeypatch, testbed, fraction, expect_safe):
-    # floor = GP mean - tr_z sd at the first policy, minus the fraction of its distance to the bound (0 on LQR)
+@pytest.mark.parametrize("offset, restarts", [(+0.002, True), (-0.002, False)])
+def test_gp_restart_below_restarts_only_from_a_start_low_in_the_return_range(offset, restarts):
+    # the exhausted region re-opens only while the first policy's mean lies in the bottom fraction of the range
+    pool = initial_policy_pool("cartpole")
+    mem = _memory("cartpole", [pool[6], pool[3]], 10, seed=3)
+    first = float(mem.returns()[mem.arrays().policy_index == 0].mean())
+    worst = -2.0 * 200  # cartpole: -2 a step at worst over 200 steps; U_max 0
+    f = (first - worst) / (0.0 - worst) + offset  # the first mean sits 0.8 return units below / above the threshold
+    cfg = make_config("isps", gp_region=0.025, gp_region_min=0.025, gp_restart_below=f)
+    learner = TrustRegionISPSLearner(make("cartpole").policy, cfg, np.random.default_rng(0))
+    learner.improved = lambda m: False
+    assert learner.restart_allowed(mem) is restarts
+    learner._failures = 1
+    learner._last_global = (np.array(mem.policies[1].theta, float), 1e9, 0.0)  # a second failure at the minimum
+    learner._calibrate_region(mem)
+    if restarts:
+        assert learner.region == pytest.approx(cfg.gp_region_max) and not learner._replicate
+    else:  # a good start replicates its incumbent, as a run that has improved does
+        assert learner.region == pytest.approx(0.025) and learner._replicate
+    lqr = TrustRegionISPSLearner(TB.policy, make_config("isps", gp_restart_below=0.999), np.random.default_rng(0))
+    assert not lqr.restart_allowed(_lqr_memory([THETA0]))  # no bound known: no restart below 1
+    assert TrustRegionISPSLearner(TB.policy, make_config("isps"), np.random.default_rng(0)).restart_allowed(
+        _lqr_memory([THETA0]))  # the default, 1: always
+    for bad in (1.5, -0.1, float("nan")):
+        with pytest.raises(ValueError, match="gp_restart_below"):
+            make_config("isps", gp_restart_below=bad)
+
+
+@pytest.mark.parametrize("testbed, fraction, expect_safe, reference",
+                         [("lqr", 0.5, True, "lower_bound"), ("lqr", 0.5, True, "mean"), ("lqr", 0.0, False, "mean"),
+                          ("no-such-testbed", 0.5, False, "lower_bound")])
+def test_global_step_searches_the_safe_set_relative_to_the_first_policy(monkeypatch, testbed, fraction, expect_safe,
+                                                                        reference):
+    # floor = GP mean (- tr_z sd with reference "lower_bound") at the first policy, minus the fraction of its
+    # distance to the bound (0 on LQR)
     mem = _lqr_memory([THETA0, lqr_theta(-0.5, 0.3), lqr_theta(-0.3, 0.4)])
     mem.testbed = testbed
-    cfg = make_config("isps", gp_safe_fraction=fraction)
+    cfg = make_config("isps", gp_safe_fraction=fraction, gp_safe_reference=reference)
     learner = TrustRegionISPSLearner(TB.policy, cfg, np.random.default_rng(0))
     seen = {}
     real_predict, real_max = PolicyGP.predict, PolicyGP.maximise_ei
@@ -556,7 +589,8 @@ def test_global_step_searches_the_safe_set_relative_to_the_first_policy(monkeypa
     def spy(gp, rng, **kw):
         seen["safe"] = kw.get("safe")
         m0, s0 = real_predict(gp, THETA0)
-        seen["floor"] = float(m0[0] - 2.0 * s0[0] - fraction * (0.0 - m0[0]))
+        seen["floor"] = float(m0[0] - 2.0 * s0[0] * (reference == "lower_bound") - fraction * (0.0 - m0[0]))
+        seen["sd0"] = float(s0[0])
         return real_max(gp, rng, **kw)
 
     monkeypatch.setattr(PolicyGP, "maximise_ei", spy)
@@ -566,6 +600,7 @@ def test_global_step_searches_the_safe_set_relative_to_the_first_policy(monkeypa
         return
     floor, z = seen["safe"]
     assert z == cfg.tr_z and floor == pytest.approx(seen["floor"], rel=1e-12)
+    assert seen["sd0"] > 1e-3  # the two references differ by 2 sd
     assert floor < float(np.mean(mem.returns()[:10]))  # below the first policy's own mean: the start is safe
     # with nothing safe there is no global step, not even a pending replication: the local step is taken
     monkeypatch.setattr(PolicyGP, "maximise_ei", lambda gp, rng, **kw: None)

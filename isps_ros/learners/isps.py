@@ -224,10 +224,18 @@ class ISPSConfig(SearchConfig):
     #: a run that has not improved on its first policy re-opens the region to gp_region_max once the smallest
     #: region has failed twice more (where it would otherwise replicate: TuRBO's restart)
     gp_restart_unimproved: bool = True
+    #: ... only while the first policy's mean lies below R_worst + gp_restart_below (U_max - R_worst) (see
+    #: gp_escape_below): a failing start may re-open the region to the whole box, a good one may not (1: at any
+    #: start, also where no bound is known; below 1 no restart where none is known)
+    gp_restart_below: float = 1.0
     #: the global step searches only the safe set, where the GP's lower bound mean - tr_z sd is at least
     #: the GP's at the first policy minus this fraction of its distance to the return's upper bound
     #: (SafeOpt; 0: no safe set, nor where no bound is known)
     gp_safe_fraction: float = 0.5
+    #: what the safe set's floor is measured from at the first policy: "lower_bound" (the GP's mean - tr_z sd
+    #: there) or "mean" (the GP's mean there), so that a start the GP knows poorly does not lower the floor;
+    #: then the first policy itself is outside the safe set until the GP knows it within the margin
+    gp_safe_reference: str = "lower_bound"
     #: where the EI gate refuses the region's global step, search the whole box (its safe set) as well, and take
     #: that step if it passes the gate (a run stuck on a plateau after a small improvement: cartpole), while
     #: gp_escape_below allows it
@@ -291,10 +299,13 @@ class ISPSConfig(SearchConfig):
             raise ValueError(f"tr_z must be > 0, got {self.tr_z!r}")
         if not 0 <= self.gp_safe_fraction < np.inf:
             raise ValueError(f"gp_safe_fraction must be finite and >= 0, got {self.gp_safe_fraction!r}")
+        if self.gp_safe_reference not in ("lower_bound", "mean"):
+            raise ValueError(f"gp_safe_reference must be 'lower_bound' or 'mean', got {self.gp_safe_reference!r}")
         if not 0 <= self.explore_ei < np.inf:
             raise ValueError(f"explore_ei must be finite and >= 0, got {self.explore_ei!r}")
-        if not 0 <= self.gp_escape_below <= 1:
-            raise ValueError(f"gp_escape_below must lie in [0, 1], got {self.gp_escape_below!r}")
+        for name in ("gp_escape_below", "gp_restart_below"):
+            if not 0 <= getattr(self, name) <= 1:
+                raise ValueError(f"{name} must lie in [0, 1], got {getattr(self, name)!r}")
         if not 0 <= self.batch_noise_prior_df < np.inf:
             raise ValueError(f"batch_noise_prior_df must be finite and >= 0, got {self.batch_noise_prior_df!r}")
         if not 0 <= self.improve_fraction < 1:
@@ -592,14 +603,25 @@ class TrustRegionISPSLearner(Learner):
     def escape_allowed(self, memory: TrialMemory) -> bool:
         """May ``gp_escape`` search the whole box: is the best past mean below R_worst + ``gp_escape_below``
         (U_max - R_worst)?  Always with ``gp_escape_below`` 1; never, below 1, where a bound is unknown."""
-        f = self.config.gp_escape_below
-        if f >= 1:
+        _, means, _ = self.policy_means(memory)
+        return self.in_bottom(memory, float(np.max(means)), self.config.gp_escape_below)
+
+    def restart_allowed(self, memory: TrialMemory) -> bool:
+        """May ``gp_restart_unimproved`` re-open the region: is the first policy's mean below R_worst +
+        ``gp_restart_below`` (U_max - R_worst)?  Always with ``gp_restart_below`` 1; never, below 1, where a bound
+        is unknown."""
+        _, means, _ = self.policy_means(memory)
+        return self.in_bottom(memory, float(means[0]), self.config.gp_restart_below)
+
+    def in_bottom(self, memory: TrialMemory, value: float, fraction: float) -> bool:
+        """Is ``value`` below R_worst + ``fraction`` (U_max - R_worst), the bottom of the return's range?  Always
+        with ``fraction`` 1; never, below 1, where a bound is unknown."""
+        if fraction >= 1:
             return True
         worst, upper = self.worst_return(memory), return_upper_bound(memory.testbed)
         if worst is None or upper is None:
             return False
-        _, means, _ = self.policy_means(memory)
-        return bool(np.max(means) < worst + f * (upper - worst))
+        return bool(value < worst + fraction * (upper - worst))
 
     def _prepare_search(self, memory: TrialMemory) -> bool:
         """Hand the search the trust region's radius and the standard error for the run's state (se_form*).
@@ -682,7 +704,7 @@ class TrustRegionISPSLearner(Learner):
             self._failures += 1
             if self._failures >= 2:
                 smallest = self.region <= cfg.gp_region_min
-                if smallest and cfg.gp_restart_unimproved and not improved:
+                if smallest and cfg.gp_restart_unimproved and not improved and self.restart_allowed(memory):
                     self.region, self._failures = cfg.gp_region_max, 0  # TuRBO's restart, for a run still at its start
                     return
                 if smallest and cfg.gp_replicate:
@@ -727,7 +749,8 @@ class TrustRegionISPSLearner(Learner):
         bound = return_upper_bound(memory.testbed)
         if cfg.gp_safe_fraction and bound is not None:
             m0, s0 = gp.predict(thetas[0])
-            safe = (float(m0[0] - cfg.tr_z * s0[0] - cfg.gp_safe_fraction * max(bound - m0[0], 0.0)), cfg.tr_z)
+            ref = m0[0] - (cfg.tr_z * s0[0] if cfg.gp_safe_reference == "lower_bound" else 0.0)
+            safe = (float(ref - cfg.gp_safe_fraction * max(bound - m0[0], 0.0)), cfg.tr_z)
         theta = gp.maximise_ei(rng, box=(np.maximum(low, incumbent - half), np.minimum(high, incumbent + half)),
                                safe=safe)
         if theta is None:  # nothing safe in the region: no step (a pending replication waits for the next one)
