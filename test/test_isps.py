@@ -544,34 +544,6 @@ def test_an_exhausted_region_restarts_only_in_a_run_still_at_its_start(monkeypat
         assert learner.region == pytest.approx(cfg.gp_region_max) and not learner._replicate
 
 
-@pytest.mark.parametrize("offset, restarts", [(+0.002, True), (-0.002, False)])
-def test_gp_restart_below_restarts_only_from_a_start_low_in_the_return_range(offset, restarts):
-    # the exhausted region re-opens only while the first policy's mean lies in the bottom fraction of the range
-    pool = initial_policy_pool("cartpole")
-    mem = _memory("cartpole", [pool[6], pool[3]], 10, seed=3)
-    first = float(mem.returns()[mem.arrays().policy_index == 0].mean())
-    worst = -2.0 * 200  # cartpole: -2 a step at worst over 200 steps; U_max 0
-    f = (first - worst) / (0.0 - worst) + offset  # the first mean sits 0.8 return units below / above the threshold
-    cfg = make_config("isps", gp_region=0.025, gp_region_min=0.025, gp_restart_below=f)
-    learner = TrustRegionISPSLearner(make("cartpole").policy, cfg, np.random.default_rng(0))
-    learner.improved = lambda m: False
-    assert learner.restart_allowed(mem) is restarts
-    learner._failures = 1
-    learner._last_global = (np.array(mem.policies[1].theta, float), 1e9, 0.0)  # a second failure at the minimum
-    learner._calibrate_region(mem)
-    if restarts:
-        assert learner.region == pytest.approx(cfg.gp_region_max) and not learner._replicate
-    else:  # a good start replicates its incumbent, as a run that has improved does
-        assert learner.region == pytest.approx(0.025) and learner._replicate
-    lqr = TrustRegionISPSLearner(TB.policy, make_config("isps", gp_restart_below=0.999), np.random.default_rng(0))
-    assert not lqr.restart_allowed(_lqr_memory([THETA0]))  # no bound known: no restart below 1
-    assert TrustRegionISPSLearner(TB.policy, make_config("isps"), np.random.default_rng(0)).restart_allowed(
-        _lqr_memory([THETA0]))  # the default, 1: always
-    for bad in (1.5, -0.1, float("nan")):
-        with pytest.raises(ValueError, match="gp_restart_below"):
-            make_config("isps", gp_restart_below=bad)
-
-
 @pytest.mark.parametrize("testbed, fraction, expect_safe, reference",
                          [("lqr", 0.5, True, "lower_bound"), ("lqr", 0.5, True, "mean"), ("lqr", 0.0, False, "mean"),
                           ("no-such-testbed", 0.5, False, "lower_bound")])

@@ -224,10 +224,6 @@ class ISPSConfig(SearchConfig):
     #: a run that has not improved on its first policy re-opens the region to gp_region_max once the smallest
     #: region has failed twice more (where it would otherwise replicate: TuRBO's restart)
     gp_restart_unimproved: bool = True
-    #: ... only while the first policy's mean lies below R_worst + gp_restart_below (U_max - R_worst) (see
-    #: gp_escape_below): a failing start may re-open the region to the whole box, a good one may not (1: at any
-    #: start, also where no bound is known; below 1 no restart where none is known)
-    gp_restart_below: float = 1.0
     #: the global step searches only the safe set, where the GP's lower bound mean - tr_z sd is at least
     #: the GP's at the first policy minus this fraction of its distance to the return's upper bound
     #: (SafeOpt; 0: no safe set, nor where no bound is known)
@@ -303,9 +299,8 @@ class ISPSConfig(SearchConfig):
             raise ValueError(f"gp_safe_reference must be 'lower_bound' or 'mean', got {self.gp_safe_reference!r}")
         if not 0 <= self.explore_ei < np.inf:
             raise ValueError(f"explore_ei must be finite and >= 0, got {self.explore_ei!r}")
-        for name in ("gp_escape_below", "gp_restart_below"):
-            if not 0 <= getattr(self, name) <= 1:
-                raise ValueError(f"{name} must lie in [0, 1], got {getattr(self, name)!r}")
+        if not 0 <= self.gp_escape_below <= 1:
+            raise ValueError(f"gp_escape_below must lie in [0, 1], got {self.gp_escape_below!r}")
         if not 0 <= self.batch_noise_prior_df < np.inf:
             raise ValueError(f"batch_noise_prior_df must be finite and >= 0, got {self.batch_noise_prior_df!r}")
         if not 0 <= self.improve_fraction < 1:
@@ -603,25 +598,14 @@ class TrustRegionISPSLearner(Learner):
     def escape_allowed(self, memory: TrialMemory) -> bool:
         """May ``gp_escape`` search the whole box: is the best past mean below R_worst + ``gp_escape_below``
         (U_max - R_worst)?  Always with ``gp_escape_below`` 1; never, below 1, where a bound is unknown."""
-        _, means, _ = self.policy_means(memory)
-        return self.in_bottom(memory, float(np.max(means)), self.config.gp_escape_below)
-
-    def restart_allowed(self, memory: TrialMemory) -> bool:
-        """May ``gp_restart_unimproved`` re-open the region: is the first policy's mean below R_worst +
-        ``gp_restart_below`` (U_max - R_worst)?  Always with ``gp_restart_below`` 1; never, below 1, where a bound
-        is unknown."""
-        _, means, _ = self.policy_means(memory)
-        return self.in_bottom(memory, float(means[0]), self.config.gp_restart_below)
-
-    def in_bottom(self, memory: TrialMemory, value: float, fraction: float) -> bool:
-        """Is ``value`` below R_worst + ``fraction`` (U_max - R_worst), the bottom of the return's range?  Always
-        with ``fraction`` 1; never, below 1, where a bound is unknown."""
-        if fraction >= 1:
+        f = self.config.gp_escape_below
+        if f >= 1:
             return True
         worst, upper = self.worst_return(memory), return_upper_bound(memory.testbed)
         if worst is None or upper is None:
             return False
-        return bool(value < worst + fraction * (upper - worst))
+        _, means, _ = self.policy_means(memory)
+        return bool(np.max(means) < worst + f * (upper - worst))
 
     def _prepare_search(self, memory: TrialMemory) -> bool:
         """Hand the search the trust region's radius and the standard error for the run's state (se_form*).
@@ -704,7 +688,7 @@ class TrustRegionISPSLearner(Learner):
             self._failures += 1
             if self._failures >= 2:
                 smallest = self.region <= cfg.gp_region_min
-                if smallest and cfg.gp_restart_unimproved and not improved and self.restart_allowed(memory):
+                if smallest and cfg.gp_restart_unimproved and not improved:
                     self.region, self._failures = cfg.gp_region_max, 0  # TuRBO's restart, for a run still at its start
                     return
                 if smallest and cfg.gp_replicate:
