@@ -573,7 +573,7 @@ def test_global_step_searches_the_safe_set_relative_to_the_first_policy(monkeypa
     floor, z = seen["safe"]
     assert z == cfg.tr_z and floor == pytest.approx(seen["floor"], rel=1e-12)
     assert seen["sd0"] > 1e-3  # the two references differ by 2 sd
-    assert floor < float(np.mean(mem.returns()[:10]))  # below the first policy's own mean: the start is safe
+    assert floor < float(np.mean(mem.returns()[:10]))  # below the first policy's own mean
     # with nothing safe there is no global step, not even a pending replication: the local step is taken
     monkeypatch.setattr(PolicyGP, "maximise_ei", lambda gp, rng, **kw: None)
     theta, predicted, ei, rep = learner._global_step(mem)
@@ -600,7 +600,7 @@ def test_safe_global_step_lies_in_the_safe_set():
         gp = PolicyGP(low, high).fit(th, means, sems, np.random.default_rng([learner.seed, len(th)]))
         (m0,), (s0,) = gp.predict(th[0])
         (m,), (s,) = gp.predict(theta)
-        return m - 2.0 * s, m0 - 2.0 * s0 - 0.5 * (0.0 - m0)
+        return m - 2.0 * s, m0 - 0.5 * (0.0 - m0)  # the default floor: from the GP's mean at the first policy
 
     lcb, floor = step_and_bound(0.5)
     assert lcb >= floor

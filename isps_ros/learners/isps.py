@@ -108,12 +108,16 @@ still at its start otherwise spent its last 30-49 batches on perturbations of a 
 around which nothing better had been found, and ended below it on average.  And the global
 step searches only the *safe set* (``gp_safe_fraction``; SafeOpt, Sui et al. 2015, as in
 safe controller tuning on robots, Berkenkamp et al. 2016): the thetas where the GP's lower
-bound, mean - ``tr_z`` sd, is at least the same bound at the first policy minus
-``gp_safe_fraction`` (a half) of the first policy's GP mean's distance to the return's upper
-bound.  A good start (acrobot's -80) thus explores only where the GP's lower bound is at most
-40 below its lower bound at the start, while a failing one (cartpole's -380) has a floor near
--570, which bounds little.  The first policy itself is always in the safe set, but the step
-searches random points of the region around the incumbent, so it can find none.  Where no
+bound, mean - ``tr_z`` sd, is at least the GP's mean at the first policy minus
+``gp_safe_fraction`` (a half) of that mean's distance to the return's upper bound
+(``gp_safe_reference`` "mean", session 19).  A good start (acrobot's -80) thus explores only
+where the GP's lower bound is at least -120, while a failing one (cartpole's -380) has a floor
+near -570, which bounds little.  Until session 18 the floor was measured from the GP's lower
+bound at the first policy instead (``gp_safe_reference`` "lower_bound"), so a start the GP knew
+poorly lowered it: an acrobot first batch with one fall in 10 has a standard error of about 77,
+and the floor of such a start sat some 150 further down.  The first policy itself is in the
+safe set once the GP knows it within the margin; the step searches random points of the
+region around the incumbent, so it can find none.  Where no
 upper bound is known (``gym:<id>``) there is no safe set; where nothing in the region is safe,
 the local step is taken (diagnostic ``gp_safe_empty``), and a pending replication waits for
 the next global step.
@@ -225,13 +229,14 @@ class ISPSConfig(SearchConfig):
     #: region has failed twice more (where it would otherwise replicate: TuRBO's restart)
     gp_restart_unimproved: bool = True
     #: the global step searches only the safe set, where the GP's lower bound mean - tr_z sd is at least
-    #: the GP's at the first policy minus this fraction of its distance to the return's upper bound
-    #: (SafeOpt; 0: no safe set, nor where no bound is known)
+    #: the GP's mean at the first policy (gp_safe_reference) minus this fraction of its distance to the return's
+    #: upper bound (SafeOpt; 0: no safe set, nor where no bound is known)
     gp_safe_fraction: float = 0.5
-    #: what the safe set's floor is measured from at the first policy: "lower_bound" (the GP's mean - tr_z sd
-    #: there) or "mean" (the GP's mean there), so that a start the GP knows poorly does not lower the floor;
-    #: then the first policy itself is outside the safe set until the GP knows it within the margin
-    gp_safe_reference: str = "lower_bound"
+    #: what the safe set's floor is measured from at the first policy: "mean" (the GP's mean there; session 19) or
+    #: "lower_bound" (the GP's mean - tr_z sd there, sessions 12-18, under which a start the GP knows poorly
+    #: lowered the floor); with "mean" the first policy itself is outside the safe set until the GP knows it
+    #: within the margin
+    gp_safe_reference: str = "mean"
     #: where the EI gate refuses the region's global step, search the whole box (its safe set) as well, and take
     #: that step if it passes the gate (a run stuck on a plateau after a small improvement: cartpole), while
     #: gp_escape_below allows it
