@@ -372,6 +372,22 @@ def format_progress(done: int, total: int, elapsed: float, eta: float, name: str
     return f"[{done}/{total}] {pct:5.1f}%  elapsed {hms(elapsed)}  ETA {hms(eta)}  {name}".rstrip()
 
 
+def _exit_with_parent(parent: int, period: float = 0.5) -> None:
+    """Worker initializer: a daemon thread that ends the worker once its parent ``parent`` (a pid) is gone.
+
+    A parent stopped by SIGTERM or SIGKILL runs no clean-up, and its spawned workers would go on
+    with the queued runs; the run a worker leaves half-written is not complete, and the grid reruns it.
+    """
+    import threading
+
+    def watch():
+        while os.getppid() == parent:
+            time.sleep(period)
+        os._exit(1)
+
+    threading.Thread(target=watch, daemon=True, name="exit-with-parent").start()
+
+
 #: environment variables that cap a BLAS library's threads
 BLAS_THREAD_VARIABLES = ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS")
 
@@ -384,13 +400,15 @@ def worker_pool(workers: int):
     (OpenBLAS does for the policies' means) puts twice as many busy threads as cores,
     which measured 1.5x slower on acrobot with 2 workers.  The cap is an environment
     variable read when numpy loads, so the workers are spawned, not forked, while it
-    is set (variables the user set are left alone; all are restored afterwards).
+    is set (variables the user set are left alone; all are restored afterwards).  A worker
+    ends itself once this process is gone (:func:`_exit_with_parent`).
     """
     saved = {k: os.environ.get(k) for k in BLAS_THREAD_VARIABLES}
     for k in BLAS_THREAD_VARIABLES:
         os.environ.setdefault(k, "1")
     try:
-        with ProcessPoolExecutor(max_workers=workers, mp_context=multiprocessing.get_context("spawn")) as pool:
+        with ProcessPoolExecutor(max_workers=workers, mp_context=multiprocessing.get_context("spawn"),
+                                 initializer=_exit_with_parent, initargs=(os.getpid(),)) as pool:
             yield pool
     finally:
         for k, v in saved.items():

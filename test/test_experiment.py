@@ -5,6 +5,7 @@ import math
 import os
 import subprocess
 import sys
+import time
 
 import numpy as np
 import pytest
@@ -186,3 +187,45 @@ def test_grid_workers_get_one_blas_thread_and_the_parent_keeps_its_environment(m
         seen = {k: pool.submit(os.getenv, k).result() for k in ex.BLAS_THREAD_VARIABLES}
     assert seen == {"OPENBLAS_NUM_THREADS": "1", "OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "3"}
     assert "OPENBLAS_NUM_THREADS" not in os.environ and os.environ["MKL_NUM_THREADS"] == "3"
+
+
+def _gone(pid: int) -> bool:
+    try:
+        with open(f"/proc/{pid}/status") as f:
+            return any(line.startswith("State:") and "Z" in line.split()[1] for line in f)  # exited, not reaped
+    except FileNotFoundError:
+        return True
+
+
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="reads /proc")
+def test_grid_workers_end_when_the_parent_is_killed(tmp_path):
+    # a parent stopped by SIGTERM runs no clean-up; its workers must not go on with the queued runs
+    script = tmp_path / "parent.py"
+    script.write_text(
+        "import os, sys, time\n"
+        "from isps_ros import experiment as ex\n\n"
+        "def nap(seconds):\n"
+        "    print(os.getpid(), flush=True)\n"
+        "    time.sleep(seconds)\n\n"
+        "if __name__ == '__main__':\n"
+        "    with ex.worker_pool(2) as pool:\n"
+        "        futures = [pool.submit(nap, 120) for _ in range(4)]\n"
+        "        time.sleep(300)\n")
+    env = dict(os.environ, PYTHONPATH=os.pathsep.join([str(ex.Path(ex.__file__).resolve().parent.parent),
+                                                        os.environ.get("PYTHONPATH", "")]))
+    proc = subprocess.Popen([sys.executable, str(script)], stdout=subprocess.PIPE, text=True, env=env,
+                            cwd=str(tmp_path))
+    try:
+        workers = [int(proc.stdout.readline()) for _ in range(2)]
+        assert len(set(workers)) == 2 and proc.pid not in workers
+        proc.terminate()
+        proc.wait(timeout=30)
+        deadline = time.monotonic() + 15
+        while not all(_gone(p) for p in workers) and time.monotonic() < deadline:
+            time.sleep(0.1)
+        assert all(_gone(p) for p in workers), "a worker outlived its parent"
+    finally:
+        proc.kill()
+        for p in locals().get("workers", []):
+            if not _gone(p):
+                os.kill(p, 9)
