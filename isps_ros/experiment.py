@@ -36,6 +36,7 @@ import math
 import multiprocessing
 import os
 import sys
+import threading
 import time
 from concurrent.futures import ProcessPoolExecutor, as_completed
 from dataclasses import dataclass, field
@@ -378,8 +379,6 @@ def _exit_with_parent(parent: int, period: float = 0.5) -> None:
     A parent stopped by SIGTERM or SIGKILL runs no clean-up, and its spawned workers would go on
     with the queued runs; the run a worker leaves half-written is not complete, and the grid reruns it.
     """
-    import threading
-
     def watch():
         while os.getppid() == parent:
             time.sleep(period)
