@@ -215,8 +215,9 @@ def test_grid_workers_end_when_the_parent_is_killed(tmp_path):
                                                         os.environ.get("PYTHONPATH", "")]))
     proc = subprocess.Popen([sys.executable, str(script)], stdout=subprocess.PIPE, text=True, env=env,
                             cwd=str(tmp_path))
+    workers = []
     try:
-        workers = [int(proc.stdout.readline()) for _ in range(2)]
+        workers += [int(proc.stdout.readline()) for _ in range(2)]
         assert len(set(workers)) == 2 and proc.pid not in workers
         proc.terminate()
         proc.wait(timeout=30)
@@ -226,6 +227,6 @@ def test_grid_workers_end_when_the_parent_is_killed(tmp_path):
         assert all(_gone(p) for p in workers), "a worker outlived its parent"
     finally:
         proc.kill()
-        for p in locals().get("workers", []):
+        for p in workers:
             if not _gone(p):
                 os.kill(p, 9)
