@@ -608,6 +608,107 @@ def test_safe_global_step_lies_in_the_safe_set():
     assert floor_free == pytest.approx(floor) and lcb_free < floor  # without the safe set it would leave it
 
 
+# -- the no-worse guard ---------------------------------------------------------------------------
+
+
+def _guarded(monkeypatch, **overrides):
+    """An isps learner with the guard on, on LQR with a return range of [-100, 0] (LQR declares none)."""
+    cfg = make_config("isps", guard=True, **overrides)
+    learner = TrustRegionISPSLearner(TB.policy, cfg, np.random.default_rng(0))
+    monkeypatch.setattr(isps_module, "return_upper_bound", lambda name: 0.0)
+    monkeypatch.setattr(learner, "worst_return", lambda memory: -100.0)
+    return learner
+
+
+BAD = [lqr_theta(-0.1, 0.9 + 0.01 * k) for k in range(6)]  # about -40 each, against the start's -12.4
+
+
+def test_theta_means_pool_every_batch_of_a_theta_against_brute_force():
+    other = lqr_theta(-0.5, 0.3)
+    mem = _lqr_memory([THETA0, other, THETA0, THETA0], n=7)
+    learner = TrustRegionISPSLearner(TB.policy, make_config("isps"), np.random.default_rng(0))
+    thetas, means, sems = learner.theta_means(mem)
+    np.testing.assert_array_equal(thetas, [THETA0, other])
+    R, idx = mem.returns(), mem.arrays().policy_index
+    for k, rows in enumerate([np.isin(idx, [0, 2, 3]), idx == 1]):
+        assert means[k] == pytest.approx(R[rows].mean(), rel=1e-12)
+        assert sems[k] == pytest.approx(R[rows].std(ddof=1) / np.sqrt(rows.sum()), rel=1e-12)
+    assert learner.policy_means(mem)[1].size == 4  # per batch, as before
+
+
+def test_guard_strikes_on_a_window_below_the_first_policy_and_re_runs_it(monkeypatch):
+    learner = _guarded(monkeypatch)
+    mem = _lqr_memory([THETA0] + BAD[:5])
+    learner._window, learner._last_step = [1, 2, 3, 4], np.array(BAD[4], float)
+    learner.guard_update(mem)
+    assert (learner.strikes, learner.guard_wait, learner._window) == (1, 1, [1, 2, 3, 4, 5])
+    p = learner.propose(mem)
+    np.testing.assert_array_equal(p.theta, THETA0)  # the first policy, run again
+    R0 = mem.returns()[mem.arrays().policy_index == 0]
+    assert p.diagnostics["guard_fallback"] == 1.0 and p.diagnostics["guard_wait"] == 0.0
+    assert p.diagnostics["predicted"] == pytest.approx(R0.mean())  # its own trials' mean
+    assert learner._last_step is None and learner._last is None  # neither judged nor a trust-region step
+    fresh = _guarded(monkeypatch)
+    fresh.restore(p.diagnostics)
+    assert (fresh.strikes, fresh.guard_wait, fresh._last_step) == (1, 0, None)
+    again = _lqr_memory([THETA0] + BAD[:5] + [THETA0])
+    q = learner.propose(again)  # the wait is over: a step again, and the guard will judge it
+    assert q.diagnostics["guard_fallback"] == 0.0 and q.diagnostics["guard_strikes"] == 1.0
+    np.testing.assert_array_equal(learner._last_step, q.theta)
+    fresh.restore({**q.diagnostics, **{f"theta_{n}": v for n, v in zip(TB.policy.param_names, q.theta)}})
+    np.testing.assert_array_equal(fresh._last_step, q.theta)
+
+
+@pytest.mark.parametrize("strikes, max_wait, wait", [(0, 16, 1), (2, 16, 4), (4, 16, 16), (6, 16, 16), (3, 5, 5)])
+def test_guard_waits_twice_as_long_after_each_strike_up_to_its_cap(monkeypatch, strikes, max_wait, wait):
+    learner = _guarded(monkeypatch, guard_max_wait=max_wait)
+    mem = _lqr_memory([THETA0] + BAD[:5])
+    learner.strikes, learner._window, learner._last_step = strikes, [1, 2, 3, 4], np.array(BAD[4], float)
+    learner.guard_update(mem)
+    assert (learner.strikes, learner.guard_wait) == (strikes + 1, wait)
+
+
+def test_guard_takes_a_strike_back_on_a_full_window_not_below_and_judges_no_window_that_is_not_full(monkeypatch):
+    near = [lqr_theta(-0.1, 0.5 + 0.001 * k) for k in range(1, 6)]  # within the noise of the start
+    learner = _guarded(monkeypatch)
+    mem = _lqr_memory([THETA0] + near)
+    learner.strikes, learner._window, learner._last_step = 2, [1, 2, 3, 4], np.array(near[4], float)
+    learner.guard_update(mem)
+    assert (learner.strikes, learner.guard_wait) == (1, 0)
+    learner = _guarded(monkeypatch)
+    bad = _lqr_memory([THETA0] + BAD[:4])
+    learner._window, learner._last_step = [1, 2, 3], np.array(BAD[3], float)
+    learner.guard_update(bad)  # 4 steps: not judged
+    assert (learner.strikes, learner.guard_wait, len(learner._window)) == (0, 0, 4)
+    learner._last_step = np.array(BAD[5], float)
+    learner.guard_update(bad)  # its trials are not in yet: nothing happens, it is still to be judged
+    assert len(learner._window) == 4 and learner._last_step is not None
+
+
+def test_guard_applies_only_to_a_good_first_policy_and_only_where_the_bounds_are_known(monkeypatch):
+    mem = _lqr_memory([THETA0] + BAD[:5])  # the start's mean is about -12 in [-100, 0]
+    m0 = float(mem.returns()[mem.arrays().policy_index == 0].mean())
+    assert TrustRegionISPSLearner(TB.policy, make_config("isps", guard=True),
+                                  np.random.default_rng(0)).guard_applies(mem) is False  # LQR: no bounds
+    for above, applies in (((m0 + 100) / 100 - 0.01, True), ((m0 + 100) / 100 + 0.01, False)):
+        learner = _guarded(monkeypatch, guard_above=above)
+        assert learner.guard_applies(mem) is applies
+        learner._window, learner._last_step = [1, 2, 3, 4], np.array(BAD[4], float)
+        learner.guard_update(mem)
+        assert learner.strikes == int(applies)
+    assert make_config("isps").guard  # on by default (session 20)
+    off = TrustRegionISPSLearner(TB.policy, make_config("isps", guard=False), np.random.default_rng(0))
+    monkeypatch.setattr(off, "worst_return", lambda memory: -100.0)
+    assert off.guard_applies(mem) is False
+
+
+def test_guard_options_are_validated():
+    for name, bad in (("guard_window", 0), ("guard_window", 2.5), ("guard_max_wait", 0), ("guard_above", 1.5),
+                      ("guard_above", float("nan"))):
+        with pytest.raises(ValueError, match=name):
+            make_config("isps", **{name: bad})
+
+
 def _learner_with_prediction(predicted, divergence):
     learner = TrustRegionISPSLearner(TB.policy, make_config("isps"), np.random.default_rng(0))
     learner._last = (np.array(THETA0, float), predicted, divergence)

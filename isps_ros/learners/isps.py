@@ -132,6 +132,20 @@ refine that plateau to the end while box-wide Bayesian optimisation found the be
 a good run (acrobot's best batches near 0, LQR with no known bound) never escapes, so the
 escape cannot send it to the box's unstable or falling policies (diagnostic ``gp_escape``).
 
+A model-free guard keeps a good start from being left worse (``guard``, on since session 20): the GP and the
+importance weights both miss the falls that make acrobot's good starts worse (the GP steps' optimism,
+the missing mass below), but the realised returns do not.  Where the first policy is good (its mean in
+the top quarter of the return's range, ``guard_above``; never where no bound is known), the guard
+pools the trials of the last ``guard_window`` (5) steps, local or global, and compares their mean with
+that of every trial at the first policy's theta: ``tr_z`` standard errors below is a *strike*, and
+after the k-th strike the next min(2^(k-1), ``guard_max_wait``) batches run the first policy again
+(an exponential back-off); a full window that is not below takes one strike back.  Those re-runs
+also measure the reference: a first batch of 10 balancing trials is an upward-biased pick, and each
+re-run pools more of the start's trials into the mean the steps are judged by.  They are neither
+trust-region nor GP-region steps, and they are not judged (diagnostics ``guard_fallback``,
+``guard_strikes``, ``guard_wait``; :meth:`restore` takes the strikes and the wait back on resume, and
+the window refills).
+
 The final policy (:meth:`recommend`, what the run hands over) is never a global step: it
 is the local search's best lower bound, or with ``recommend_coverage`` (off) the best of that
 answer and the past policies by a bound that also counts the trajectories the memory does not
@@ -257,6 +271,18 @@ class ISPSConfig(SearchConfig):
     #: within variances with this many prior degrees of freedom (moderated variances, Smyth 2004), so that a
     #: batch whose 10 trials happened to agree (acrobot: none fell) is not read as exact; 0: each policy's own
     batch_noise_prior_df: float = 0.0
+    #: the no-worse guard (TrustRegionISPSLearner.guard_update): where the first policy is good (guard_above), the
+    #: last guard_window steps' trials having a mean tr_z standard errors below the first policy's is a strike,
+    #: and after the k-th strike the next min(2^(k-1), guard_max_wait) batches re-run the first policy; a window
+    #: not below takes a strike back
+    guard: bool = True
+    #: steps in the guard's window
+    guard_window: int = 5
+    #: ... where the first policy's mean lies above R_worst + guard_above (U_max - R_worst) (the top quarter of the
+    #: return's range; never where the testbed declares no bounds)
+    guard_above: float = 0.75
+    #: the longest run of re-runs of the first policy after a strike
+    guard_max_wait: int = 16
 
     #: the final policy (recommend) is the best of the local search's answer and the past policies by
     #: U_cov - lcb_lambda * se, U_cov counting the share of each one's trajectories that the memory does not
@@ -308,6 +334,12 @@ class ISPSConfig(SearchConfig):
             raise ValueError(f"gp_escape_below must lie in [0, 1], got {self.gp_escape_below!r}")
         if not 0 <= self.batch_noise_prior_df < np.inf:
             raise ValueError(f"batch_noise_prior_df must be finite and >= 0, got {self.batch_noise_prior_df!r}")
+        if not 0 <= self.guard_above <= 1:
+            raise ValueError(f"guard_above must lie in [0, 1], got {self.guard_above!r}")
+        if int(self.guard_window) != self.guard_window or self.guard_window < 1:
+            raise ValueError(f"guard_window must be an integer >= 1, got {self.guard_window!r}")
+        if int(self.guard_max_wait) != self.guard_max_wait or self.guard_max_wait < 1:
+            raise ValueError(f"guard_max_wait must be an integer >= 1, got {self.guard_max_wait!r}")
         if not 0 <= self.improve_fraction < 1:
             raise ValueError(f"improve_fraction must lie in [0, 1), got {self.improve_fraction!r}")
 
@@ -425,6 +457,12 @@ class TrustRegionISPSLearner(Learner):
         #: the last calibration: (realised mean, z score) or None
         self.last_calibration: tuple[float, float] | None = None
         self.last_result = None
+        #: the no-worse guard: strikes, re-runs of the first policy still to come, the last step it has to judge
+        #: and the memory's policy indices of the last guard_window steps
+        self.strikes = 0
+        self.guard_wait = 0
+        self._last_step: np.ndarray | None = None
+        self._window: list[int] = []
 
     # ------------------------------------------------------------------ trust region
     def _calibrate(self, memory: TrialMemory) -> None:
@@ -461,21 +499,37 @@ class TrustRegionISPSLearner(Learner):
         if isinstance(h, (int, float)) and np.isfinite(h) and h >= 0:
             self.harm = int(h)
         self._replicate = values.get("gp_replicate_next") == 1.0  # older bags: none pending
+        strikes, wait = values.get("guard_strikes"), values.get("guard_wait")
+        if isinstance(strikes, (int, float)) and np.isfinite(strikes) and strikes >= 0:
+            self.strikes = int(strikes)
+        if isinstance(wait, (int, float)) and np.isfinite(wait) and wait >= 0:
+            self.guard_wait = int(wait)
+        theta = self._theta_of(values)
+        if values.get("guard_fallback") == 0.0 and values.get("gp_replicate") != 1.0:
+            self._last_step = theta  # the step the guard has still to judge (its window refills after a resume)
+        if theta is None:
+            return
         if values.get("global_step") == 1.0:
             try:
-                theta = np.array([float(values[f"theta_{n}"]) for n in self.policy.param_names])
                 self._last_global = (theta, float(values["gp_best_before"]),
                                      float(values.get("gp_best_before_se", 0.0)))  # older bags: no s.e.
             except (KeyError, TypeError, ValueError):
                 pass
             return
         try:
-            theta = np.array([float(values[f"theta_{n}"]) for n in self.policy.param_names])
             pred, div = float(values["u_hat"]), float(values["tr_divergence"])
         except (KeyError, TypeError, ValueError):
             return
-        if np.all(np.isfinite(theta)) and np.isfinite(pred) and np.isfinite(div):
+        if np.isfinite(pred) and np.isfinite(div):
             self._last = (theta, pred, div)
+
+    def _theta_of(self, values: dict) -> np.ndarray | None:
+        """The policy (n,) of recorded progress values (``theta_<name>``), or None where one is missing or not finite."""
+        try:
+            theta = np.array([float(values[f"theta_{n}"]) for n in self.policy.param_names])
+        except (KeyError, TypeError, ValueError):
+            return None
+        return theta if np.all(np.isfinite(theta)) else None
 
     # ------------------------------------------------------------------ proposals
     def propose(self, memory: TrialMemory) -> Proposal:
@@ -484,6 +538,7 @@ class TrustRegionISPSLearner(Learner):
         improved: any positive improvement): then the GP step."""
         self._calibrate(memory)
         self._calibrate_region(memory)
+        self.guard_update(memory)
         improved = self._prepare_search(memory)
         result = self.last_result = self.search.search(memory)
         est = self.search._estimator
@@ -495,6 +550,18 @@ class TrustRegionISPSLearner(Learner):
                   "gp_region": self.region, "gp_failures": float(self._failures), "gp_harm": float(self.harm)})
         if self.last_calibration is not None:
             d["realised_last"], d["tr_z"] = self.last_calibration
+        if self.guard_wait > 0 and self.guard_applies(memory):  # the guard: re-run the first policy
+            self.guard_wait -= 1
+            _, means, _ = self.theta_means(memory)
+            theta, predicted = memory.policy_thetas[0], float(means[0])
+            self._last = None  # not a step of the trust region (nor of the GP's region)
+            e = est.evaluate(theta)
+            d.update({"global_step": 0.0, "guard_fallback": 1.0, "guard_strikes": float(self.strikes),
+                      "guard_wait": float(self.guard_wait), "gp_replicate_next": float(self._replicate),
+                      "predicted": predicted, "u_hat": float(e.u_hat[0]), "ess": float(e.ess[0]),
+                      "tr_divergence": float("nan")})
+            return Proposal(theta, self.config.trials_per_iteration, d)
+        d.update({"guard_fallback": 0.0, "guard_strikes": float(self.strikes), "guard_wait": float(self.guard_wait)})
         harm_stop = 0 < self.config.explore_harm <= self.harm
         if not gain >= self.config.explore_below * se0 and memory.n_trials >= 2 and not harm_stop:
             theta, predicted, ei, rep = self._global_step(memory)
@@ -515,6 +582,7 @@ class TrustRegionISPSLearner(Learner):
                 best, best_se = float(means[b]), float(sems[b])
                 if rep is None:
                     self._last, self._last_global = None, (np.array(theta), best, best_se)
+                    self._last_step = np.array(theta)
                 else:  # re-run the incumbent: not a step of the region's search
                     (theta, predicted), self._replicate = rep, False
                     self._last, self._last_global = None, None
@@ -528,6 +596,7 @@ class TrustRegionISPSLearner(Learner):
         div = float(self.search.divergence(est, result.theta)[0]) if result.inner_iterations else 0.0
         d["gp_replicate_next"] = float(self._replicate)
         self._last = (np.array(result.theta), float(result.u_hat), div)
+        self._last_step = np.array(result.theta)
         d.update({"global_step": 0.0, "predicted": float(result.u_hat), "tr_divergence": div})
         return Proposal(result.theta, self.config.trials_per_iteration, d)
 
@@ -655,8 +724,22 @@ class TrustRegionISPSLearner(Learner):
         pooled one); with ``batch_noise_prior_df`` d > 0, s^2 is moderated to (d s0^2 + (n - 1) s^2) / (d + n - 1),
         s0^2 the median within variance of the policies with n > 1 (a policy with n = 1 gets s0^2).
         """
+        return self._group_means(memory, memory.arrays().policy_index)
+
+    def theta_means(self, memory: TrialMemory) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """As :meth:`policy_means`, with the trials of every past policy that has the same theta pooled.
+
+        Returns the distinct thetas (K, n) in the order they were first run (row 0: the first policy), the
+        mean return of all their trials (K,) and its standard error (K,).
+        """
+        thetas = memory.policy_thetas
+        first = np.argmax(np.all(thetas[:, None, :] == thetas[None, :, :], axis=2), axis=1)  # (J,) first equal
+        return self._group_means(memory, first[memory.arrays().policy_index])
+
+    def _group_means(self, memory: TrialMemory, group: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Theta (K, n), mean return (K,) and standard error (K,) of each policy index in ``group`` (N,) with trials."""
         R = memory.returns(self.config.gamma)
-        idx = memory.arrays().policy_index
+        idx = group
         J = len(memory.policies)
         n = np.bincount(idx, minlength=J).astype(float)
         mean = np.bincount(idx, weights=R, minlength=J) / np.maximum(n, 1)
@@ -669,6 +752,45 @@ class TrustRegionISPSLearner(Learner):
             var = (df0 * float(np.median(var[n > 1])) + dof * np.where(n > 1, var, 0.0)) / (df0 + dof)
         keep = n > 0
         return memory.policy_thetas[keep], mean[keep], np.sqrt(var[keep] / n[keep])
+
+    # ------------------------------------------------------------------ the no-worse guard
+    def guard_applies(self, memory: TrialMemory) -> bool:
+        """Is the guard on (``guard``) and the first policy good: the mean of all trials at its theta above
+        R_worst + ``guard_above`` (U_max - R_worst)?  Never where the testbed declares no bounds."""
+        if not self.config.guard or not memory.n_trials:
+            return False
+        worst, upper = self.worst_return(memory), return_upper_bound(memory.testbed)
+        if worst is None or upper is None:
+            return False
+        _, means, _ = self.theta_means(memory)
+        return bool(means[0] > worst + self.config.guard_above * (upper - worst))
+
+    def guard_update(self, memory: TrialMemory) -> None:
+        """Judge the steps once the last one's trials are in.
+
+        The window is the batches of the last ``guard_window`` steps (proposals that were not the guard's
+        re-runs of the first policy).  Once it is full, it is a strike if the mean of its trials lies ``tr_z``
+        standard errors below the mean of all trials at the first policy's theta: after the k-th strike the
+        next min(2^(k-1), ``guard_max_wait``) batches re-run the first policy.  A full window that is not below
+        takes one strike back.
+        """
+        if self._last_step is None:
+            return
+        hit = np.flatnonzero(np.all(memory.policy_thetas == self._last_step, axis=1))
+        if hit.size == 0:
+            return  # its trials are not in yet
+        self._last_step = None
+        self._window = (self._window + [int(hit[-1])])[-self.config.guard_window:]
+        if len(self._window) < self.config.guard_window or not self.guard_applies(memory):
+            return
+        R = memory.returns(self.config.gamma)
+        Rw = R[np.isin(memory.arrays().policy_index, self._window)]
+        _, means, sems = self.theta_means(memory)
+        if np.mean(Rw) < means[0] - self.config.tr_z * np.hypot(np.std(Rw, ddof=1) / np.sqrt(Rw.size), sems[0]):
+            self.strikes += 1
+            self.guard_wait = int(min(2 ** (self.strikes - 1), self.config.guard_max_wait))
+        else:
+            self.strikes = max(self.strikes - 1, 0)
 
     def _calibrate_region(self, memory: TrialMemory) -> None:
         """Resize the global step's region: grow after a step that beat the best mean (once improved: by ``gp_grow_z``
