@@ -524,7 +524,7 @@ class TrustRegionISPSLearner(Learner):
             self._last = (theta, pred, div)
 
     def _theta_of(self, values: dict) -> np.ndarray | None:
-        """The policy (n,) of recorded progress values (``theta_<name>``), or None where one is missing or not finite."""
+        """The policy (n,) of recorded progress values (``theta_<name>``); None where one is missing or not finite."""
         try:
             theta = np.array([float(values[f"theta_{n}"]) for n in self.policy.param_names])
         except (KeyError, TypeError, ValueError):
@@ -736,10 +736,9 @@ class TrustRegionISPSLearner(Learner):
         first = np.argmax(np.all(thetas[:, None, :] == thetas[None, :, :], axis=2), axis=1)  # (J,) first equal
         return self._group_means(memory, first[memory.arrays().policy_index])
 
-    def _group_means(self, memory: TrialMemory, group: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """Theta (K, n), mean return (K,) and standard error (K,) of each policy index in ``group`` (N,) with trials."""
+    def _group_means(self, memory: TrialMemory, idx: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Theta (K, n), mean return (K,) and standard error (K,) of each policy index in ``idx`` (N,) with trials."""
         R = memory.returns(self.config.gamma)
-        idx = group
         J = len(memory.policies)
         n = np.bincount(idx, minlength=J).astype(float)
         mean = np.bincount(idx, weights=R, minlength=J) / np.maximum(n, 1)
