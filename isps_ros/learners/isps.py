@@ -767,11 +767,12 @@ class TrustRegionISPSLearner(Learner):
     def guard_update(self, memory: TrialMemory) -> None:
         """Judge the steps once the last one's trials are in.
 
-        The window is the batches of the last ``guard_window`` steps (proposals that were not the guard's
-        re-runs of the first policy).  Once it is full, it is a strike if the mean of its trials lies ``tr_z``
-        standard errors below the mean of all trials at the first policy's theta: after the k-th strike the
-        next min(2^(k-1), ``guard_max_wait``) batches re-run the first policy.  A full window that is not below
-        takes one strike back.
+        The window is the batches of the last ``guard_window`` steps (local or GP proposals: neither the
+        guard's re-runs of the first policy nor the GP step's replications); a strike does not clear it.  Once
+        it is full, it is a strike if the mean of its trials lies ``tr_z`` standard errors of the difference
+        (hypot of the window's and the reference's) below the mean of all trials at the first policy's theta:
+        with k the strikes net of those taken back, the next min(2^(k-1), ``guard_max_wait``) batches re-run
+        the first policy.  A full window that is not below takes one strike back.
         """
         if self._last_step is None:
             return
