@@ -235,6 +235,27 @@ def test_improved_compares_the_best_policy_with_the_first_by_standard_errors():
     assert not learner.improved(_lqr_memory([better, start]))  # the first policy is the best
 
 
+def test_with_improve_pooled_start_a_re_run_of_the_first_policy_is_not_an_improvement_on_it():
+    default = TrustRegionISPSLearner(TB.policy, make_config("isps"), np.random.default_rng(0))
+    start, other = np.array(THETA0, float), np.array(lqr_theta(-0.5, 0.3), float)
+    default.policy_means = lambda m: (np.array([start, start]), np.array([-12.0, -2.0]), np.full(2, 0.5))
+    assert default.improved(TrialMemory("lqr", 2))  # off (the default): a lucky re-run counts
+    assert not make_config("isps").improve_pooled_start
+    learner = TrustRegionISPSLearner(TB.policy, make_config("isps", improve_pooled_start=True),
+                                     np.random.default_rng(0))
+    empty = TrialMemory("lqr", 2)
+    learner.policy_means = lambda m: (np.array([start, other]), np.array([-12.0, -2.0]), np.full(2, 0.5))
+    assert learner.improved(empty)  # 10 above the first at s.e. 0.5 each side, 5% of the way to 0: improved
+    learner.policy_means = lambda m: (np.array([start, start]), np.array([-12.0, -2.0]), np.full(2, 0.5))
+    assert not learner.improved(empty)  # the same numbers from a re-run of the first policy: not
+    # a later policy is judged against every trial at the first policy's theta (pooled: -7 +- 0.35)
+    learner.policy_means = lambda m: (np.array([start, start, other]), np.array([-12.0, -2.0, -9.0]), np.full(3, 0.5))
+    learner.theta_means = lambda m: (np.array([start, other]), np.array([-7.0, -9.0]), np.array([0.35, 0.5]))
+    assert not learner.improved(empty)
+    learner.theta_means = lambda m: (np.array([start, other]), np.array([-10.5, -9.0]), np.array([0.35, 0.5]))
+    assert learner.improved(empty)  # 1.5 above the pooled -10.5 (2 hypot(0.5, 0.35) = 1.22), 14% of the way
+
+
 @pytest.mark.parametrize("testbed, means, fraction, improved", [
     ("cartpole", [-380.0, -376.0], 0.0, True),    # 4 above the first at 1.4 s.e. each side: significant
     ("cartpole", [-380.0, -376.0], 0.05, False),  # ... but 1% of the way from -380 to the bound 0
@@ -246,7 +267,7 @@ def test_improved_compares_the_best_policy_with_the_first_by_standard_errors():
 def test_improved_needs_a_fraction_of_the_gap_to_the_return_bound(monkeypatch, testbed, means, fraction, improved):
     learner = TrustRegionISPSLearner(make("cartpole").policy, make_config("isps", improve_fraction=fraction),
                                      np.random.default_rng(0))
-    monkeypatch.setattr(learner, "policy_means", lambda m: (None, np.array(means), np.array([1.0, 1.0])))
+    monkeypatch.setattr(learner, "policy_means", lambda m: (np.arange(2.0)[:, None], np.array(means), np.ones(2)))
     assert learner.improved(TrialMemory(testbed, 5)) == improved
 
 
@@ -263,11 +284,12 @@ def test_improve_multiplicity_is_bonferronis_z_for_the_best_of_the_later_policie
                                      np.random.default_rng(0))
     means = np.full(J, -380.0)
     means[-1] += gain
-    monkeypatch.setattr(learner, "policy_means", lambda m: (None, means, np.ones(J)))
+    thetas = np.arange(float(J))[:, None]  # J distinct policies
+    monkeypatch.setattr(learner, "policy_means", lambda m: (thetas, means, np.ones(J)))
     assert learner.improved(TrialMemory("cartpole", 5)) == improved
     plain = TrustRegionISPSLearner(make("cartpole").policy, make_config("isps", improve_fraction=0.0),
                                    np.random.default_rng(0))
-    monkeypatch.setattr(plain, "policy_means", lambda m: (None, means, np.ones(J)))
+    monkeypatch.setattr(plain, "policy_means", lambda m: (thetas, means, np.ones(J)))
     assert plain.improved(TrialMemory("cartpole", 5))  # 2 sqrt 2 = 2.83 below every gain
 
 
@@ -702,9 +724,41 @@ def test_guard_applies_only_to_a_good_first_policy_and_only_where_the_bounds_are
     assert off.guard_applies(mem) is False
 
 
+def test_guard_confirms_a_first_policy_that_may_be_good_with_one_more_batch_before_any_step(monkeypatch):
+    one = _lqr_memory([THETA0])
+    R0 = one.returns()
+    m0, s0 = float(R0.mean()), float(R0.std(ddof=1) / np.sqrt(R0.size))
+    assert TrustRegionISPSLearner(TB.policy, make_config("isps"),
+                                  np.random.default_rng(0)).guard_confirms(one) is False  # LQR: no bounds
+    for reach, confirms in ((m0 + 2.0 * s0 - 0.01, True), (m0 + 2.0 * s0 + 0.01, False)):
+        # the quarter's threshold at `reach`
+        learner = _guarded(monkeypatch, guard_above=(reach + 100.0) / 100.0, guard_confirm=1)
+        assert learner.guard_confirms(one) is confirms
+    # the threshold above the mean, below its upper bound
+    learner = _guarded(monkeypatch, guard_above=(m0 + s0 + 100.0) / 100.0, guard_confirm=1)
+    assert learner.guard_applies(one) is False and learner.guard_confirms(one) is True
+    p = learner.propose(one)
+    np.testing.assert_array_equal(p.theta, THETA0)  # the first policy again, before any step
+    assert p.diagnostics["guard_fallback"] == 1.0 and p.diagnostics["guard_wait"] == 0.0
+    assert p.diagnostics["predicted"] == pytest.approx(m0) and learner.guard_wait == 0
+    assert learner._last_step is None and learner._last is None
+    assert learner.guard_confirms(_lqr_memory([THETA0, THETA0])) is False  # confirmed: 2 batches
+    assert learner.guard_confirms(_lqr_memory([THETA0, BAD[0]])) is False  # a step has been run
+    two = _guarded(monkeypatch, guard_above=(m0 + s0 + 100.0) / 100.0, guard_confirm=2)
+    assert two.guard_confirms(_lqr_memory([THETA0, THETA0])) is True
+    assert _guarded(monkeypatch, guard_above=(m0 + s0 + 100.0) / 100.0, guard_confirm=0).guard_confirms(one) is False
+    off = TrustRegionISPSLearner(TB.policy, make_config("isps", guard=False, guard_confirm=1,
+                                                        guard_above=(m0 + s0 + 100.0) / 100.0),
+                                 np.random.default_rng(0))
+    monkeypatch.setattr(off, "worst_return", lambda memory: -100.0)
+    assert off.guard_confirms(one) is False
+    assert make_config("isps").guard_confirm == 0  # off: measured in session 21, not adopted
+    assert _guarded(monkeypatch, guard_above=(m0 + s0 + 100.0) / 100.0).guard_confirms(one) is False
+
+
 def test_guard_options_are_validated():
     for name, bad in (("guard_window", 0), ("guard_window", 2.5), ("guard_max_wait", 0), ("guard_above", 1.5),
-                      ("guard_above", float("nan"))):
+                      ("guard_above", float("nan")), ("guard_confirm", -1), ("guard_confirm", 1.5)):
         with pytest.raises(ValueError, match=name):
             make_config("isps", **{name: bad})
 

@@ -144,7 +144,11 @@ also measure the reference: a first batch of 10 balancing trials is an upward-bi
 re-run pools more of the start's trials into the mean the steps are judged by.  They are neither
 trust-region nor GP-region steps, and they are not judged (diagnostics ``guard_fallback``,
 ``guard_strikes``, ``guard_wait``; :meth:`restore` takes the strikes and the wait back on resume, and
-the window refills).
+the window refills).  An option, off (``guard_confirm``, session 21): before the first step, a first
+batch that might be good (its mean plus ``tr_z`` standard errors in the top quarter) is confirmed by
+more batches of the first policy, so that whether the guard applies, and its reference, rest on more
+than one batch.  With one more batch, acrobot lost 11.7 ± 9.2 at 500 trials and 4 of 80 runs ended
+below their start instead of 3.
 
 The final policy (:meth:`recommend`, what the run hands over) is never a global step: it
 is the local search's best lower bound, or with ``recommend_coverage`` (off) the best of that
@@ -220,6 +224,10 @@ class ISPSConfig(SearchConfig):
     #: "improved" compares the *best* of the J - 1 later policies with the first, so its z accounts for that
     #: pick (Bonferroni): z = Phi^-1(1 - Phi(-tr_z) / (J - 1)) instead of tr_z (2.84 at J = 11, 3.31 at J = 50)
     improve_multiplicity: bool = False
+    #: "improved" takes the first policy as the mean of every trial at its theta and does not count its
+    #: re-runs (the guard's, a replication) as later policies; off, the first batch is the first policy and
+    #: every later batch a later one (measured in session 21 and not adopted: docs/results.md)
+    improve_pooled_start: bool = False
     #: stop taking global steps once this many of them realised a mean significantly (tr_z standard
     #: errors) below the first policy's (0, the default: never stop; it kept failing cartpole starts failing)
     explore_harm: int = 0
@@ -283,6 +291,11 @@ class ISPSConfig(SearchConfig):
     guard_above: float = 0.75
     #: the longest run of re-runs of the first policy after a strike
     guard_max_wait: int = 16
+    #: before the first step, re-run the first policy until its theta holds 1 + guard_confirm batches, where
+    #: the mean of its trials plus tr_z standard errors reaches the guard's quarter (guard_above), so that
+    #: whether the guard applies, and the reference it judges steps by, rest on more than one batch; 0: never
+    #: (measured in session 21 and not adopted: docs/results.md)
+    guard_confirm: int = 0
 
     #: the final policy (recommend) is the best of the local search's answer and the past policies by
     #: U_cov - lcb_lambda * se, U_cov counting the share of each one's trajectories that the memory does not
@@ -340,6 +353,8 @@ class ISPSConfig(SearchConfig):
             raise ValueError(f"guard_window must be an integer >= 1, got {self.guard_window!r}")
         if int(self.guard_max_wait) != self.guard_max_wait or self.guard_max_wait < 1:
             raise ValueError(f"guard_max_wait must be an integer >= 1, got {self.guard_max_wait!r}")
+        if int(self.guard_confirm) != self.guard_confirm or self.guard_confirm < 0:
+            raise ValueError(f"guard_confirm must be an integer >= 0, got {self.guard_confirm!r}")
         if not 0 <= self.improve_fraction < 1:
             raise ValueError(f"improve_fraction must lie in [0, 1), got {self.improve_fraction!r}")
 
@@ -550,8 +565,9 @@ class TrustRegionISPSLearner(Learner):
                   "gp_region": self.region, "gp_failures": float(self._failures), "gp_harm": float(self.harm)})
         if self.last_calibration is not None:
             d["realised_last"], d["tr_z"] = self.last_calibration
-        if self.guard_wait > 0 and self.guard_applies(memory):  # the guard: re-run the first policy
-            self.guard_wait -= 1
+        waiting = self.guard_wait > 0 and self.guard_applies(memory)
+        if waiting or self.guard_confirms(memory):  # the guard: re-run the first policy
+            self.guard_wait -= int(waiting)
             _, means, _ = self.theta_means(memory)
             theta, predicted = memory.policy_thetas[0], float(means[0])
             self._last = None  # not a step of the trust region (nor of the GP's region)
@@ -696,19 +712,32 @@ class TrustRegionISPSLearner(Learner):
         """Is the best past policy's mean return above the first policy's by more than ``tr_z`` standard errors,
         and (``improve_fraction``) by that fraction of the first mean's distance to the return's upper bound?
 
-        With ``improve_multiplicity`` the z is Bonferroni's for the best of the J - 1 later policies.
+        The first policy is the first batch, and every later batch is a later policy, re-runs of the first
+        included; with ``improve_pooled_start`` the first policy is the mean of every trial at its theta, and
+        its re-runs (the guard's, a replication) are not later policies.  With ``improve_multiplicity`` the z
+        is Bonferroni's for the best of the later policies.
         """
-        _, means, sems = self.policy_means(memory)
-        b = int(np.argmax(means))
-        gain = means[b] - means[0]
+        thetas, means, sems = self.policy_means(memory)
         cfg = self.config
+        start = np.arange(means.size) == 0  # (J,) the batches that are the first policy
+        if cfg.improve_pooled_start:
+            start = np.all(thetas == thetas[0], axis=1)
+        if start.all():
+            return False
+        m0, s0 = means[0], sems[0]
+        if start.sum() > 1:
+            _, pooled, pooled_se = self.theta_means(memory)
+            m0, s0 = pooled[0], pooled_se[0]
+        later = np.flatnonzero(~start)
+        b = int(later[np.argmax(means[later])])
+        gain = means[b] - m0
         z = cfg.tr_z
-        if cfg.improve_multiplicity and means.size > 2:  # the best of J - 1 policies: Bonferroni
-            z = float(special.ndtri(1.0 - special.ndtr(-cfg.tr_z) / (means.size - 1)))
-        if not gain > z * np.hypot(sems[b], sems[0]):
+        if cfg.improve_multiplicity and later.size > 1:  # the best of the later policies: Bonferroni
+            z = float(special.ndtri(1.0 - special.ndtr(-cfg.tr_z) / later.size))
+        if not gain > z * np.hypot(sems[b], s0):
             return False
         bound = return_upper_bound(memory.testbed)
-        return bool(not cfg.improve_fraction or bound is None or gain >= cfg.improve_fraction * (bound - means[0]))
+        return bool(not cfg.improve_fraction or bound is None or gain >= cfg.improve_fraction * (bound - m0))
 
     def gated(self, improved: bool) -> bool:
         """Does exploration have to prove itself (the EI gate, significant beats to grow the region)?
@@ -763,6 +792,24 @@ class TrustRegionISPSLearner(Learner):
             return False
         _, means, _ = self.theta_means(memory)
         return bool(means[0] > worst + self.config.guard_above * (upper - worst))
+
+    def guard_confirms(self, memory: TrialMemory) -> bool:
+        """Is the next batch a confirmation of the first policy (``guard_confirm``): has no step been run yet,
+        does its theta hold at most ``guard_confirm`` batches, and does the mean of its trials plus ``tr_z``
+        standard errors reach R_worst + ``guard_above`` (U_max - R_worst)?  Never where no bound is known.
+
+        Stateless (a function of the memory), so a resumed run confirms exactly as it would have."""
+        cfg = self.config
+        if not cfg.guard or not cfg.guard_confirm or not memory.n_trials:
+            return False
+        thetas = memory.policy_thetas
+        if not np.all(thetas == thetas[0]) or len(thetas) > cfg.guard_confirm:
+            return False
+        worst, upper = self.worst_return(memory), return_upper_bound(memory.testbed)
+        if worst is None or upper is None:
+            return False
+        _, means, sems = self.theta_means(memory)
+        return bool(means[0] + cfg.tr_z * sems[0] > worst + cfg.guard_above * (upper - worst))
 
     def guard_update(self, memory: TrialMemory) -> None:
         """Judge the steps once the last one's trials are in.
