@@ -18,10 +18,11 @@ This module never imports rclpy.
 from __future__ import annotations
 
 import numpy as np
-from scipy import linalg, optimize
-from scipy.stats import norm
+from scipy import linalg, optimize, special
+from scipy.linalg import lapack
 
 _SQRT5 = np.sqrt(5.0)
+_SQRT2PI = np.sqrt(2 * np.pi)
 
 
 def search_box(box_scale: float, testbed: str | None, theta0: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -44,8 +45,41 @@ def search_box(box_scale: float, testbed: str | None, theta0: np.ndarray) -> tup
 
 def matern52(a: np.ndarray, b: np.ndarray, lengths: np.ndarray) -> np.ndarray:
     """k(a, b) / signal variance for inputs of shapes (P, n) and (Q, n); shape (P, Q)."""
-    d = np.sqrt(np.maximum(np.sum(((a[:, None, :] - b[None, :, :]) / lengths) ** 2, axis=-1), 0.0))
+    return _matern52_of_differences(a[:, None, :] - b[None, :, :], lengths)
+
+
+def _matern52_of_differences(diff: np.ndarray, lengths: np.ndarray) -> np.ndarray:
+    """:func:`matern52` from the differences a[:, None] - b[None] (P, Q, n): the likelihood's loop reuses them."""
+    d = np.sqrt(np.maximum(np.sum((diff / lengths) ** 2, axis=-1), 0.0))
     return (1.0 + _SQRT5 * d + 5.0 / 3.0 * d * d) * np.exp(-_SQRT5 * d)
+
+
+def _kernel_matrix(diff: np.ndarray, lengths: np.ndarray, signal: float, diagonal: np.ndarray) -> np.ndarray:
+    """K = signal * k(X, X) + diag(diagonal), shape (J, J), from the inputs' differences (J, J, n).
+
+    The same numbers as ``signal * matern52(X, X, lengths) + np.diag(diagonal)``: the off-diagonal
+    terms gain +0.0, so the diagonal is added in place.
+    """
+    K = signal * _matern52_of_differences(diff, lengths)
+    K[np.diag_indices(len(K))] += diagonal
+    return K
+
+
+def _cholesky_lower(K: np.ndarray) -> np.ndarray | None:
+    """The lower Cholesky factor of K (J, J) in LAPACK's layout, as ``linalg.cho_factor(K, lower=True)[0]``
+    computes it (the same ``potrf`` call), or None where K is not positive definite.
+
+    The wrappers' checks and copies cost more than a 50 x 50 factorisation, and the hyperparameter
+    fit factorises thousands of times; the caller checks that K is finite.
+    """
+    c, info = lapack.dpotrf(K, lower=1, clean=0)
+    return None if info > 0 else c
+
+
+def _cho_solve_lower(c: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """x with K x = b, b of shape (J,) or (J, m) and x of b's shape, from :func:`_cholesky_lower`'s factor c (J, J):
+    ``linalg.cho_solve((c, True), b)`` without its checks (the same ``potrs`` call)."""
+    return lapack.dpotrs(c, b, lower=1)[0]
 
 
 class PolicyGP:
@@ -77,16 +111,18 @@ class PolicyGP:
         z = (y - self.mu) / self.sd
         floor = (np.asarray(sems, dtype=float) / self.sd) ** 2
         n = X.shape[1]
+        diff = X[:, None, :] - X[None, :, :]
 
         def nll(p):
             lengths, signal, noise = np.exp(p[:n]), np.exp(p[n]), np.exp(p[n + 1])
-            K = signal * matern52(X, X, lengths) + np.diag(noise + floor + 1e-8)
-            try:
-                c = linalg.cho_factor(K, lower=True)
-            except linalg.LinAlgError:
+            K = _kernel_matrix(diff, lengths, signal, noise + floor + 1e-8)
+            if not np.all(np.isfinite(K)):
+                raise ValueError("GP likelihood: the kernel matrix is not finite")
+            c = _cholesky_lower(K)
+            if c is None:
                 return 1e25
-            alpha = linalg.cho_solve(c, z)
-            return 0.5 * z @ alpha + np.sum(np.log(np.diag(c[0])))
+            alpha = _cho_solve_lower(c, z)
+            return 0.5 * z @ alpha + np.sum(np.log(np.diag(c)))
 
         bounds = [(np.log(1e-2), np.log(1e1))] * n + [(np.log(1e-2), np.log(1e2)), (np.log(1e-6), np.log(1.0))]
         starts = [np.r_[np.full(n, np.log(0.3)), 0.0, np.log(0.05)]]
@@ -96,9 +132,9 @@ class PolicyGP:
         p = best.x
         self.lengths, self.signal, self.noise = np.exp(p[:n]), float(np.exp(p[n])), float(np.exp(p[n + 1]))
         self.X = X
-        K = self.signal * matern52(X, X, self.lengths) + np.diag(self.noise + floor + 1e-8)
-        self._chol = linalg.cho_factor(K, lower=True)
-        self._alpha = linalg.cho_solve(self._chol, z)
+        K = _kernel_matrix(diff, self.lengths, self.signal, self.noise + floor + 1e-8)
+        self._chol = linalg.cho_factor(K, lower=True)[0]  # the checked wrapper: raises where K is not finite
+        self._alpha = _cho_solve_lower(self._chol, z)
         self.best = float(np.max(self.signal * matern52(X, X, self.lengths) @ self._alpha if plugin else z))
         return self
 
@@ -106,8 +142,10 @@ class PolicyGP:
         """Posterior mean and standard deviation of the (noise-free) mean return, shapes (K,)."""
         Xs = self._unit(theta)
         ks = self.signal * matern52(Xs, self.X, self.lengths)
+        if not np.all(np.isfinite(ks)):
+            raise ValueError(f"PolicyGP.predict: the kernel at theta is not finite (theta {theta!r})")
         mean = ks @ self._alpha
-        v = linalg.cho_solve(self._chol, ks.T)
+        v = _cho_solve_lower(self._chol, ks.T)
         var = np.maximum(self.signal - np.sum(ks * v.T, axis=1), 1e-12)
         return self.mu + self.sd * mean, self.sd * np.sqrt(var)
 
@@ -119,8 +157,8 @@ class PolicyGP:
         """Expected improvement from the posterior mean ``m`` and standard deviation ``s`` (return units)."""
         m, s = (m - self.mu) / self.sd, s / self.sd
         imp = m - self.best - xi
-        zz = imp / s
-        return imp * norm.cdf(zz) + s * norm.pdf(zz)
+        zz = imp / s  # Phi and phi as scipy.stats.norm computes them, without its per-call overhead
+        return imp * special.ndtr(zz) + s * (np.exp(-zz ** 2 / 2.0) / _SQRT2PI)
 
     def maximise_ei(self, rng: np.random.Generator, n_random: int = 2000, n_polish: int = 3, xi: float = 0.01,
                     box: tuple[np.ndarray, np.ndarray] | None = None,

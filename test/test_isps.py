@@ -822,6 +822,39 @@ def test_safe_ei_maximum_keeps_the_posterior_lower_bound_above_the_floor():
     assert gp.maximise_ei(np.random.default_rng(2), safe=(1.0, 2.0)) is None  # nothing is that good: no step
 
 
+def test_gp_fast_paths_give_the_scipy_wrappers_numbers_bit_for_bit():
+    # the likelihood loop builds K from differences computed once, calls LAPACK directly, and EI skips
+    # scipy.stats' overhead: the same numbers to the bit, or every isps run would change (bench/bench_gp.py)
+    from scipy import linalg
+    from scipy.stats import norm
+
+    from isps_ros.surrogate import _cho_solve_lower, _cholesky_lower, _kernel_matrix, matern52
+
+    rng = np.random.default_rng(3)
+    X, lengths, extra = rng.uniform(size=(20, 9)), rng.uniform(0.05, 3.0, 9), rng.uniform(1e-8, 0.5, 20)
+    K = _kernel_matrix(X[:, None, :] - X[None, :, :], lengths, 1.7, extra)
+    assert K.tobytes() == (1.7 * matern52(X, X, lengths) + np.diag(extra)).tobytes()
+    c_ref = linalg.cho_factor(K, lower=True)
+    c = _cholesky_lower(K)
+    assert c.tobytes() == np.asfortranarray(c_ref[0]).tobytes()  # the factor and the untouched upper triangle
+    b = rng.normal(size=(20, 4))
+    for rhs in (b, b[:, 0], np.asfortranarray(b), b[:, ::2]):
+        assert _cho_solve_lower(c, rhs).tobytes() == linalg.cho_solve(c_ref, rhs).tobytes()
+    assert _cholesky_lower(K - 100 * np.eye(20)) is None  # not positive definite: the likelihood's 1e25
+    low, high = np.array([-2.0, -2.0]), np.array([2.0, 2.0])
+    X = rng.uniform(low, high, size=(12, 2))
+    gp = PolicyGP(low, high).fit(X, -np.sum(X ** 2, axis=1), np.full(12, 0.1), rng)
+    m, s = gp.predict(rng.uniform(low, high, size=(40, 2)))
+    m, s = np.r_[m, 0.0, 0.0, np.nan], np.r_[s, 0.0, np.inf, 1.0]  # at the end: z infinite, s infinite, m nan
+    with np.errstate(divide="ignore", invalid="ignore"):
+        zz = ((m - gp.mu) / gp.sd - gp.best - 0.01) / (s / gp.sd)
+        ref = ((m - gp.mu) / gp.sd - gp.best - 0.01) * norm.cdf(zz) + s / gp.sd * norm.pdf(zz)
+        ei = gp._ei(m, s, 0.01)
+    assert ei[:-1].tobytes() == ref[:-1].tobytes() and np.isnan(ei[-1]) and np.isnan(ref[-1])  # nan's sign aside
+    with pytest.raises(ValueError, match="not finite"):
+        gp.predict(np.array([[0.0, np.nan]]))
+
+
 def test_global_step_is_centred_on_the_best_gp_mean_capped_by_the_policys_own_data():
     # the LQR case of docs/results.md: a GP that smooths over a noisy unstable gain's batch
     predicted = np.array([-1.0, -0.13, -0.5])
