@@ -782,21 +782,27 @@ class TrustRegionISPSLearner(Learner):
         return memory.policy_thetas[keep], mean[keep], np.sqrt(var[keep] / n[keep])
 
     # ------------------------------------------------------------------ the no-worse guard
+    def guard_threshold(self, memory: TrialMemory) -> float | None:
+        """R_worst + ``guard_above`` (U_max - R_worst): where the first policy's mean counts as good; None where
+        the testbed declares no bounds."""
+        worst, upper = self.worst_return(memory), return_upper_bound(memory.testbed)
+        return None if worst is None or upper is None else worst + self.config.guard_above * (upper - worst)
+
     def guard_applies(self, memory: TrialMemory) -> bool:
         """Is the guard on (``guard``) and the first policy good: the mean of all trials at its theta above
-        R_worst + ``guard_above`` (U_max - R_worst)?  Never where the testbed declares no bounds."""
+        :meth:`guard_threshold`?  Never where the testbed declares no bounds."""
         if not self.config.guard or not memory.n_trials:
             return False
-        worst, upper = self.worst_return(memory), return_upper_bound(memory.testbed)
-        if worst is None or upper is None:
+        threshold = self.guard_threshold(memory)
+        if threshold is None:
             return False
         _, means, _ = self.theta_means(memory)
-        return bool(means[0] > worst + self.config.guard_above * (upper - worst))
+        return bool(means[0] > threshold)
 
     def guard_confirms(self, memory: TrialMemory) -> bool:
         """Is the next batch a confirmation of the first policy (``guard_confirm``): has no step been run yet,
         does its theta hold at most ``guard_confirm`` batches, and does the mean of its trials plus ``tr_z``
-        standard errors reach R_worst + ``guard_above`` (U_max - R_worst)?  Never where no bound is known.
+        standard errors reach :meth:`guard_threshold`?  Never where no bound is known.
 
         Stateless (a function of the memory), so a resumed run confirms exactly as it would have."""
         cfg = self.config
@@ -805,11 +811,11 @@ class TrustRegionISPSLearner(Learner):
         thetas = memory.policy_thetas
         if not np.all(thetas == thetas[0]) or len(thetas) > cfg.guard_confirm:
             return False
-        worst, upper = self.worst_return(memory), return_upper_bound(memory.testbed)
-        if worst is None or upper is None:
+        threshold = self.guard_threshold(memory)
+        if threshold is None:
             return False
         _, means, sems = self.theta_means(memory)
-        return bool(means[0] + cfg.tr_z * sems[0] > worst + cfg.guard_above * (upper - worst))
+        return bool(means[0] + cfg.tr_z * sems[0] > threshold)
 
     def guard_update(self, memory: TrialMemory) -> None:
         """Judge the steps once the last one's trials are in.
