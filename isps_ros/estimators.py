@@ -224,6 +224,11 @@ class EstimatorConfig:
     baseline_folds: int = 1
     #: discount gamma applied to the stored rewards (the testbeds use 1)
     gamma: float = 1.0
+    #: per-decision only: subtract a state-value control variate V_t(s_t) (:func:`state_values`, a
+    #: polynomial in the state fitted per step to the reward-to-go, its degree following the memory's
+    #: size), whose expectation under every theta is zero (docs/algorithm.md, "State-value control
+    #: variate"); False is the paper's estimator
+    state_baseline: bool = False
 
     def __post_init__(self):
         if self.weighting not in ("wis", "is"):
@@ -240,6 +245,8 @@ class EstimatorConfig:
             raise ValueError(f"baseline_folds must be an integer >= 1, got {self.baseline_folds!r}")
         if not 0.0 < self.gamma <= 1.0:
             raise ValueError(f"gamma must be in (0, 1], got {self.gamma!r}")
+        if self.state_baseline and self.estimate != "per_decision":
+            raise ValueError("state_baseline needs estimate 'per_decision' (it weights V_t(s_t) by prefix ratios)")
 
 
 class ReturnEstimator:
@@ -287,12 +294,35 @@ class ReturnEstimator:
         rewards = arr.rewards * disc
         # reward at step t >= T (after the last possible action) is weighted by the full ratio
         self._returns = rewards.sum(axis=1)
-        self._within_sq = _within_policy_squared_deviations(self._returns, arr.policy_index)
         self._noise_basis = None  # per-decision ESS's noise covariance, derived on first use
         step_of_reward = np.minimum(np.arange(L), T - 1)
         # per-decision: sum rewards into their prefix step (rewards past T fold into step T-1)
         self._step_rewards = np.zeros((N, T))
         np.add.at(self._step_rewards, (slice(None), step_of_reward), rewards)
+        #: the theta-independent term of U_hat: mean_i V_0(s_i0) with the state baseline, else 0
+        self._u_offset = 0.0
+        #: the polynomial degree of the state baseline in force (0: off, or too few trials for one)
+        self.state_baseline_degree = 0
+        if self.config.state_baseline:
+            # U_hat = mean_i V_0(s_i0) + sum_t WIS_t(r_t - V_t(s_t) + V_{t+1}(s_{t+1})), V_T = 0:
+            # the per-decision estimate of the temporal-difference residuals (docs/algorithm.md)
+            # fitted where the search looks: the trials weighted for the policy run last, tempered
+            # until there are FIT_ESS_PER_COEFFICIENT trials per coefficient
+            # (the richest polynomial with that many trials: quadratic, else linear, else none)
+            ds = arr.states.shape[-1]
+            degree = next((d for d in (2, 1) if N >= FIT_ESS_PER_COEFFICIENT * state_value_coefficients(ds, d)), 0)
+            if degree:
+                last = int(arr.policy_index[-1])
+                target = FIT_ESS_PER_COEFFICIENT * state_value_coefficients(ds, degree)
+                fit_w = tempered_weights(self.mixture.log_p_policies[last] - self.mixture.log_q, target)
+                values = state_values(arr.states, self._step_rewards, arr.mask, fit_w, degree=degree)
+                self._u_offset = float(np.mean(values[:, 0]))
+                self._step_rewards = self._step_rewards - values
+                self._step_rewards[:, :-1] += values[:, 1:]
+            self.state_baseline_degree = degree
+        #: the returns whose noise the standard errors measure: R_i - V_0(s_i0) with the state baseline
+        self._se_returns = self._step_rewards.sum(axis=1) if self.config.state_baseline else self._returns
+        self._within_sq = _within_policy_squared_deviations(self._se_returns, arr.policy_index)
         self._log_q_prefix = self.mixture.log_q_prefix
         self._log_q_prefix_tm = np.ascontiguousarray(self._log_q_prefix.T)
         self._step_rewards_tm = np.ascontiguousarray(self._step_rewards.T)
@@ -440,7 +470,7 @@ class ReturnEstimator:
         # per-decision: one weighted mean per step (axis N), summed over steps
         w = _weights(log_w_prefix, cfg.weighting)  # (K, T, N)
         h = np.broadcast_to(self._step_rewards_tm, w.shape)  # (K, T, N)
-        plain = np.mean(w * h, axis=2).sum(axis=1)
+        plain = np.mean(w * h, axis=2).sum(axis=1) + self._u_offset
         if cfg.baseline_depth == 0 or not baseline:
             return Estimate(plain, ess, plain, se)
         K, T = w.shape[:2]
@@ -461,13 +491,14 @@ class ReturnEstimator:
         ).reshape(K, T)
         if self._clip:
             u = np.clip(u, self._step_min, self._step_max)
-        return Estimate(u.sum(axis=1), ess, plain, se)
+        return Estimate(u.sum(axis=1) + self._u_offset, ess, plain, se)
 
     def _standard_error(self, w: np.ndarray) -> np.ndarray:
         """:attr:`Estimate.se` for mean-1 trajectory weights w~ of shape (K, N); shape (K,)."""
         N = w.shape[-1]
-        u = w @ self._returns / N
-        delta = np.sqrt(np.einsum("kn,kn->k", w * w, (self._returns - u[:, None]) ** 2)) / N
+        R = self._se_returns
+        u = w @ R / N
+        delta = np.sqrt(np.einsum("kn,kn->k", w * w, (R - u[:, None]) ** 2)) / N
         ess = np.sum(w, axis=-1) ** 2 / np.sum(w * w, axis=-1)
         noise = np.sqrt(np.maximum(w @ self._within_sq / N, 0.0) / ess)
         return np.maximum(delta, noise)
@@ -601,6 +632,120 @@ class ReturnEstimator:
     def _values(self, pts: np.ndarray, objective) -> np.ndarray:
         e = self.evaluate(pts)
         return e.u_hat if objective is None else objective(e)
+
+
+#: the state-value fit's weights are tempered until their ESS reaches this many trials per coefficient
+FIT_ESS_PER_COEFFICIENT = 10.0
+
+
+def state_value_coefficients(ds: int, degree: int = 2) -> int:
+    """Coefficients of :func:`state_values`' polynomial in a ds-dimensional state: 1 + ds (+ ds (ds + 1) / 2)."""
+    return 1 + ds + (ds * (ds + 1) // 2 if degree == 2 else 0)
+
+
+def tempered_weights(log_w: np.ndarray, target: float) -> np.ndarray:
+    """w^beta (mean 1) for the largest beta in 1, 1/2, 1/4, ..., 2^-11 whose ESS reaches ``target``; else uniform.
+
+    Parameters
+    ----------
+    log_w : ndarray, shape (N,)
+    target : float
+        ESS wanted (capped at N).
+
+    Returns
+    -------
+    ndarray, shape (N,)
+    """
+    target = min(target, log_w.size)
+    for k in range(12):
+        w = normalized_weights(log_w / 2**k)
+        if np.sum(w) ** 2 / np.sum(w * w) >= target:
+            return w
+    return np.ones(log_w.size)
+
+
+def state_values(states: np.ndarray, step_rewards: np.ndarray, mask: np.ndarray, weights: np.ndarray | None = None,
+                 ridge: float = 1e-6, degree: int = 2) -> np.ndarray:
+    """A state-value control variate V_t(s_it): the reward-to-go regressed on a polynomial in s_t.
+
+    For each step t, weighted least squares over the trials alive at t (``mask``) of
+    ``G_it = sum_{t' >= t} r_it'`` on ``[1, z, z_a z_b (a <= b)]`` (``degree`` 1: ``[1, z]``), z the state standardised
+    over those trials (a ridge of ``ridge`` times the features' mean square), and each
+    trial's value is its leave-one-out prediction (the fit's leverage h_ii, capped at
+    0.9, removes the trial's own G_it).  V does not depend on theta, so for every theta
+
+        E_Q[ P(tau_{1:t}; theta) / Q(tau_{1:t}) V_t(s_t) ]
+          = E_Q[ P(tau_{1:t-1}; theta) / Q(tau_{1:t-1}) V_t(s_t) ]
+
+    (s_t is drawn before u_t) and the per-decision estimate of the residuals
+    r_t - V_t(s_t) + V_{t+1}(s_{t+1}) plus mean_i V_0(s_i0) estimates U(theta) with V's
+    bias only through the fit's dependence on the other trials.  A V close to the
+    return's dependence on the state removes that noise from every difference of U_hat
+    between thetas (on LQR the initial state's: docs/algorithm.md).
+
+    Where a trial has terminated, no action is taken and its reward-to-go is fixed: V is
+    G itself, and the residuals there are 0.  Non-finite states (a diverged acrobot) take
+    the weighted mean of G_t, and every value is clipped to the range of G_t over the
+    trials alive at t (a quadratic fitted where the weights are extrapolates without
+    bound elsewhere).  The intercept makes V equivariant: G + c (L - t) moves every V_t
+    by the same c (L - t), and a scale scales it.
+
+    Parameters
+    ----------
+    states : ndarray, shape (N, T, ds)
+    step_rewards : ndarray, shape (N, T)
+        Rewards summed into their action step r_it (the estimator's per-decision rewards).
+    mask : ndarray of bool, shape (N, T)
+        True where an action was taken.
+    weights : ndarray, shape (N,), optional
+        Non-negative regression weights (default uniform).
+    ridge : float
+    degree : int
+        2: ``[1, z, z_a z_b]``; 1: ``[1, z]``.
+
+    Returns
+    -------
+    ndarray, shape (N, T)
+    """
+    if degree not in (1, 2):
+        raise ValueError(f"degree must be 1 or 2, got {degree!r}")
+    N, T, ds = states.shape
+    G = np.cumsum(step_rewards[:, ::-1], axis=1)[:, ::-1]
+    w_all = np.ones(N) if weights is None else np.asarray(weights, dtype=float)
+    a, b = np.triu_indices(ds)
+    out = G.copy()  # after termination no action is taken: the reward-to-go is the state's exact value
+    for t in range(T):
+        alive = mask[:, t]
+        s = states[:, t, :]
+        ok = np.all(np.isfinite(s), axis=1) & (w_all > 0) & alive
+        g = G[:, t]
+        w = w_all[ok] / w_all[ok].sum() if ok.any() else w_all[ok]
+        gm = float(w @ g[ok]) if ok.any() else float(np.mean(g[alive])) if alive.any() else 0.0
+        out[alive, t] = gm
+        if ok.sum() < 2:
+            continue
+        mu = w @ s[ok]
+        sd = np.sqrt(w @ (s[ok] - mu) ** 2)
+        sd = np.where(sd > 0, sd, 1.0)
+        z_all = (np.where(np.isfinite(s), s, 0.0) - mu) / sd
+        F_all = np.concatenate([z_all, z_all[:, a] * z_all[:, b]], axis=1) if degree == 2 else z_all.copy()
+        F_all -= w @ F_all[ok]  # centred: the intercept is the weighted mean of G
+        F = F_all[ok]
+        A = F.T @ (w[:, None] * F)
+        A[np.diag_indices_from(A)] += ridge * max(float(np.trace(A)) / A.shape[0], 1e-300)
+        try:
+            coef = linalg.solve(A, F.T @ (w * (g[ok] - gm)), assume_a="pos")
+            A_inv_Ft = linalg.solve(A, F.T, assume_a="pos")  # (p, n_ok), for the leverages
+        except (linalg.LinAlgError, ValueError):  # no usable fit: the weighted mean alone
+            coef, A_inv_Ft = np.zeros(F.shape[1]), np.zeros(F.T.shape)
+        fin = np.all(np.isfinite(s), axis=1) & alive
+        v = gm + F_all @ coef
+        # leave-one-out: a trial's own reward-to-go never enters its V_t (h_ii its leverage)
+        lev = np.minimum(w * (1.0 + np.einsum("ip,ip->i", F, A_inv_Ft.T)), 0.9)
+        v[ok] -= lev * (g[ok] - v[ok]) / (1.0 - lev)
+        # a quadratic extrapolates without bound: keep V_t within the reward-to-go seen at step t
+        out[fin, t] = np.clip(v[fin], g[alive].min(), g[alive].max())
+    return out
 
 
 def _prefix_sum(a: np.ndarray, axis: int, out: np.ndarray | None = None) -> np.ndarray:
