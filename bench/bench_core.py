@@ -14,7 +14,9 @@ The isps/ours comparison times ``learner.propose`` of each on the same 500-trial
 real trials (isps: its local search, and its GP step where it takes one), alternating
 the two so that machine load hits both alike; and isps once more with the per-decision
 standard error throughout (``se_form`` "per_decision"), so that both of the standard errors
-isps uses (before and after a run has improved, ``se_form_improved``) are timed.
+isps uses (before and after a run has improved, ``se_form_improved``) are timed; and isps with
+the state-value control variate (``state_baseline``, an option), whose fit every refresh of the
+estimator repeats; that refresh is also timed alone, without and with the option.
 
 Prints a Markdown table; results are copied into docs/benchmarks.md.
 """
@@ -26,7 +28,7 @@ import time
 
 import numpy as np
 
-from isps_ros.estimators import MixtureCache
+from isps_ros.estimators import EstimatorConfig, MixtureCache, ReturnEstimator
 from isps_ros.learners import make_config
 from isps_ros.policies import LinearGaussianPolicy
 from isps_ros.search import ESSSearch
@@ -101,6 +103,8 @@ def propose_ratio(testbed: str, n_trials: int = 500, repeats: int = 5) -> dict:
     # isps's standard error is the per-decision one once a run has improved (se_form_improved), the
     # trajectory one before; this memory is one or the other, so time the other form too
     learners["isps_pd"] = make_learner("isps", policy, np.random.default_rng(0), se_form="per_decision")
+    # the state-value control variate (an option, off): its fit runs on every refresh of the estimator
+    learners["isps_sb"] = make_learner("isps", policy, np.random.default_rng(0), state_baseline=True)
     for lr in learners.values():
         lr.propose(mem)  # builds the mixture cache (once per new batch in a run, not per call)
     times = {a: [] for a in learners}
@@ -114,9 +118,21 @@ def propose_ratio(testbed: str, n_trials: int = 500, repeats: int = 5) -> dict:
     d = {a: p.diagnostics for a, p in last.items()}
     return {"ours": med["ours"], "isps": med["isps"], "ratio": med["isps"] / med["ours"],
             "isps_pd": med["isps_pd"], "ratio_pd": med["isps_pd"] / med["ours"],
+            "isps_sb": med["isps_sb"], "ratio_sb": med["isps_sb"] / med["isps"],
             "se_per_decision": bool(d["isps"]["se_per_decision"]),
             "global_step": d["isps"].get("global_step", 0.0),
+            "global_step_sb": d["isps_sb"].get("global_step", 0.0),
+            **refresh_times(mem, policy, repeats),
             "steps": {a: (int(d[a]["inner_iterations"]), int(d[a]["evaluations"])) for a in d}}
+
+
+def refresh_times(mem: TrialMemory, policy, repeats: int = 5) -> dict:
+    """Median time of one estimator refresh (mixture cache current), without and with the state baseline."""
+    out = {}
+    for key, sb in (("refresh", False), ("refresh_sb", True)):
+        est = ReturnEstimator(policy, mem, EstimatorConfig(state_baseline=sb))
+        out[key] = median_time(est.refresh, repeats)
+    return out
 
 
 def cache_gain(n_trials, horizon, per_policy=10):
@@ -145,14 +161,17 @@ def main(argv=None):
     print()
     print("| memory | N trials | ours propose (s, median of 5) | isps propose (s) | isps / ours | "
           "accepted steps / U_hat evaluations: ours, isps | isps took a GP step | isps's standard error | "
-          "isps with the per-decision one throughout (s), / ours |")
-    print("|---|---|---|---|---|---|---|---|---|")
+          "isps with the per-decision one throughout (s), / ours | isps with state_baseline (s), / isps, GP step | "
+          "estimator refresh (s): plain, state_baseline |")
+    print("|---|---|---|---|---|---|---|---|---|---|---|")
     for tb in (["acrobot"] if args.quick or args.isps else ["cartpole", "acrobot"]):
         r = propose_ratio(tb)
         st = r["steps"]
         print(f"| {tb} | 500 | {r['ours']:.3f} | {r['isps']:.3f} | {r['ratio']:.2f} | "
               f"{st['ours'][0]} / {st['ours'][1]}, {st['isps'][0]} / {st['isps'][1]} | {'yes' if r['global_step'] else 'no'} | "
-              f"{'per-decision' if r['se_per_decision'] else 'trajectory'} | {r['isps_pd']:.3f}, {r['ratio_pd']:.2f} |")
+              f"{'per-decision' if r['se_per_decision'] else 'trajectory'} | {r['isps_pd']:.3f}, {r['ratio_pd']:.2f} | "
+              f"{r['isps_sb']:.3f}, {r['ratio_sb']:.2f}, {'yes' if r['global_step_sb'] else 'no'} | "
+              f"{r['refresh']:.3f}, {r['refresh_sb']:.3f} |")
     print()
     if args.isps:
         return

@@ -710,42 +710,44 @@ def state_values(states: np.ndarray, step_rewards: np.ndarray, mask: np.ndarray,
     if degree not in (1, 2):
         raise ValueError(f"degree must be 1 or 2, got {degree!r}")
     N, T, ds = states.shape
-    G = np.cumsum(step_rewards[:, ::-1], axis=1)[:, ::-1]
+    G = np.cumsum(step_rewards[:, ::-1], axis=1)[:, ::-1].T  # (T, N) reward-to-go, time-major
     w_all = np.ones(N) if weights is None else np.asarray(weights, dtype=float)
+    S = states.transpose(1, 0, 2)  # (T, N, ds)
+    finite = np.all(np.isfinite(S), axis=2)
+    alive = mask.T
+    ok = finite & alive & (w_all > 0)[None, :]  # the rows of each step's fit
+    W = np.where(ok, w_all[None, :], 0.0)
+    W /= np.maximum(W.sum(axis=1, keepdims=True), 1e-300)  # (T, N), each step's weights sum to 1
+    n_ok, n_alive = ok.sum(axis=1), alive.sum(axis=1)
+    gm = np.where(n_ok > 0, np.einsum("tn,tn->t", W, G),
+                  np.where(alive, G, 0.0).sum(axis=1) / np.maximum(n_alive, 1))  # (T,) weighted mean
+    # after termination no action is taken: the reward-to-go is the state's exact value
+    out = np.where(alive, gm[:, None], G)
+    S0 = np.where(finite[:, :, None], S, 0.0)
+    mu = np.einsum("tn,tnd->td", W, S0)
+    sd = np.sqrt(np.einsum("tn,tnd->td", W, (S0 - mu[:, None, :]) ** 2))
+    Z = (S0 - mu[:, None, :]) / np.where(sd > 0, sd, 1.0)[:, None, :]
     a, b = np.triu_indices(ds)
-    out = G.copy()  # after termination no action is taken: the reward-to-go is the state's exact value
-    for t in range(T):
-        alive = mask[:, t]
-        s = states[:, t, :]
-        ok = np.all(np.isfinite(s), axis=1) & (w_all > 0) & alive
-        g = G[:, t]
-        w = w_all[ok] / w_all[ok].sum() if ok.any() else w_all[ok]
-        gm = float(w @ g[ok]) if ok.any() else float(np.mean(g[alive])) if alive.any() else 0.0
-        out[alive, t] = gm
-        if ok.sum() < 2:
-            continue
-        mu = w @ s[ok]
-        sd = np.sqrt(w @ (s[ok] - mu) ** 2)
-        sd = np.where(sd > 0, sd, 1.0)
-        z_all = (np.where(np.isfinite(s), s, 0.0) - mu) / sd
-        F_all = np.concatenate([z_all, z_all[:, a] * z_all[:, b]], axis=1) if degree == 2 else z_all.copy()
-        F_all -= w @ F_all[ok]  # centred: the intercept is the weighted mean of G
-        F = F_all[ok]
-        A = F.T @ (w[:, None] * F)
-        A[np.diag_indices_from(A)] += ridge * max(float(np.trace(A)) / A.shape[0], 1e-300)
-        try:
-            coef = linalg.solve(A, F.T @ (w * (g[ok] - gm)), assume_a="pos")
-            A_inv_Ft = linalg.solve(A, F.T, assume_a="pos")  # (p, n_ok), for the leverages
-        except (linalg.LinAlgError, ValueError):  # no usable fit: the weighted mean alone
-            coef, A_inv_Ft = np.zeros(F.shape[1]), np.zeros(F.T.shape)
-        fin = np.all(np.isfinite(s), axis=1) & alive
-        v = gm + F_all @ coef
-        # leave-one-out: a trial's own reward-to-go never enters its V_t (h_ii its leverage)
-        lev = np.minimum(w * (1.0 + np.einsum("ip,ip->i", F, A_inv_Ft.T)), 0.9)
-        v[ok] -= lev * (g[ok] - v[ok]) / (1.0 - lev)
-        # a quadratic extrapolates without bound: keep V_t within the reward-to-go seen at step t
-        out[fin, t] = np.clip(v[fin], g[alive].min(), g[alive].max())
-    return out
+    F = np.concatenate([Z, Z[:, :, a] * Z[:, :, b]], axis=2) if degree == 2 else Z  # (T, N, p)
+    F = F - np.einsum("tn,tnp->tp", W, F)[:, None, :]  # centred: the intercept is the weighted mean of G
+    WF_T = (F * W[:, :, None]).transpose(0, 2, 1)  # (T, p, N)
+    A = WF_T @ F
+    p = F.shape[2]
+    A += (ridge * np.maximum(np.trace(A, axis1=1, axis2=2) / p, 1e-300))[:, None, None] * np.eye(p)
+    rhs = WF_T @ (G - gm[:, None])[:, :, None]  # (T, p, 1)
+    fit = (n_ok >= 2) & np.isfinite(A).all(axis=(1, 2)) & np.isfinite(rhs).all(axis=(1, 2))
+    A[~fit], rhs[~fit], F[~fit] = np.eye(p), 0.0, 0.0  # no usable fit: the weighted mean alone
+    X = np.linalg.solve(A, np.concatenate([rhs, F.transpose(0, 2, 1)], axis=2))  # (T, p, 1 + N)
+    v = gm[:, None] + (F @ X[:, :, :1])[:, :, 0]
+    # leave-one-out: a trial's own reward-to-go never enters its V_t (h_ii its leverage)
+    lev = np.minimum(W * (1.0 + np.einsum("tnp,tpn->tn", F, X[:, :, 1:])), 0.9)
+    v = np.where(ok, v - lev * (G - v) / (1.0 - lev), v)
+    # a quadratic extrapolates without bound: keep V_t within the reward-to-go seen at step t
+    lo = np.where(alive, G, np.inf).min(axis=1, keepdims=True)
+    hi = np.where(alive, G, -np.inf).max(axis=1, keepdims=True)
+    set_v = finite & alive & (n_ok >= 2)[:, None]
+    out = np.where(set_v, np.clip(v, lo, hi), out)
+    return out.T
 
 
 def _prefix_sum(a: np.ndarray, axis: int, out: np.ndarray | None = None) -> np.ndarray:

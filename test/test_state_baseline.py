@@ -130,3 +130,34 @@ def test_the_degree_of_the_state_value_fit_follows_the_memory():
             np.testing.assert_allclose(on.u_hat(target), off.u_hat(target), rtol=1e-12)
         else:
             assert on.u_hat(target) != off.u_hat(target)
+
+
+@pytest.mark.parametrize("degree", [1, 2])
+def test_state_values_are_weighted_least_squares_refitted_without_each_trial(degree):
+    # brute force: for each trial alive at t, refit the weighted least squares on the others (no ridge)
+    # and predict it, clipped to the range of G_t; dead steps keep G, a step with one live trial its G
+    rng = np.random.default_rng(5)
+    N, T, ds = 30, 4, 2
+    states = rng.standard_normal((N, T, ds))
+    r = rng.standard_normal((N, T))
+    mask = np.ones((N, T), bool)
+    mask[:6, 2:] = False
+    mask[1:, 3] = False  # step 3: one live trial, no fit
+    w = rng.uniform(0.2, 2.0, N)
+    V = state_values(states, r, mask, w, ridge=0.0, degree=degree)
+    G = np.cumsum(r[:, ::-1], axis=1)[:, ::-1]
+
+    def features(x):
+        quad = [x[:, a] * x[:, b] for a in range(ds) for b in range(a, ds)] if degree == 2 else []
+        return np.column_stack([np.ones(len(x)), x] + quad)
+
+    for t in range(3):
+        alive = np.flatnonzero(mask[:, t])
+        for i in alive[::4]:
+            keep = alive[alive != i]
+            sw = np.sqrt(w[keep])
+            coef = np.linalg.lstsq(features(states[keep, t]) * sw[:, None], G[keep, t] * sw, rcond=None)[0]
+            want = np.clip(features(states[i:i + 1, t]) @ coef, G[alive, t].min(), G[alive, t].max())[0]
+            np.testing.assert_allclose(V[i, t], want, rtol=1e-9, atol=1e-9)
+    np.testing.assert_array_equal(V[~mask], G[~mask])
+    assert V[0, 3] == G[0, 3]
