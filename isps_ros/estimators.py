@@ -656,11 +656,10 @@ def tempered_weights(log_w: np.ndarray, target: float) -> np.ndarray:
     -------
     ndarray, shape (N,)
     """
-    target = min(target, log_w.size)
+    log_target = np.log(min(target, log_w.size))
     for k in range(12):
-        w = normalized_weights(log_w / 2**k)
-        if np.sum(w) ** 2 / np.sum(w * w) >= target:
-            return w
+        if log_ess(log_w / 2**k) >= log_target:
+            return normalized_weights(log_w / 2**k)
     return np.ones(log_w.size)
 
 
