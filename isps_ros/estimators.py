@@ -320,7 +320,8 @@ class ReturnEstimator:
                 self._step_rewards = self._step_rewards - values
                 self._step_rewards[:, :-1] += values[:, 1:]
             self.state_baseline_degree = degree
-        #: the returns whose noise the standard errors measure: R_i - V_0(s_i0) with the state baseline
+        #: the returns whose noise the standard errors measure, and which rank the search's starts:
+        #: R_i - V_0(s_i0) with the state baseline (whose sum over steps telescopes to that)
         self._se_returns = self._step_rewards.sum(axis=1) if self.config.state_baseline else self._returns
         self._within_sq = _within_policy_squared_deviations(self._se_returns, arr.policy_index)
         self._log_q_prefix = self.mixture.log_q_prefix
@@ -373,10 +374,15 @@ class ReturnEstimator:
         Uses the cached log P(tau_i; theta_j), so it costs O(J N) and no policy
         evaluation.  ``u_hat`` here is always the trajectory WIS estimate (eq. 5.1
         without baseline), whatever the configured form: it ranks search starts.
+        With ``state_baseline`` it is the trajectory estimate of the same control
+        variate, mean_i V_0(s_i0) + WIS(R_i - V_0(s_i0)), the returns the standard error
+        measures too: on the raw returns the initial state's noise, which U_hat and the
+        standard error no longer carry, ranked LQR policies by their trials' luck
+        (docs/results.md, session 24).
         """
         log_w = self.mixture.log_p_policies - self._log_q_prefix[:, -1]
         w = normalized_weights(log_w, axis=-1)
-        u = np.mean(w * self._returns, axis=-1)
+        u = np.mean(w * self._se_returns, axis=-1) + self._u_offset
         return Estimate(u, np.exp(log_ess(log_w)), u, self._standard_error(w))
 
     def ess(self, theta: np.ndarray) -> np.ndarray:

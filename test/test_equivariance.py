@@ -64,12 +64,14 @@ def test_u_hat_is_shift_and_scale_equivariant(testbed, name, fields):
     L = base.arrays().rewards.shape[1]
     assert all(t.horizon == L for t in base.trials), "the bag's trials share one horizon"
     thetas = _thetas(testbed, base)
-    u0 = ReturnEstimator(policy, base, cfg).evaluate(thetas).u_hat
+    # U_hat at the thetas, and the estimate that ranks the search's starts (every past policy)
+    values = lambda est: np.concatenate([est.evaluate(thetas).u_hat, est.rank_past_policies().u_hat])  # noqa: E731
+    u0 = values(ReturnEstimator(policy, base, cfg))
     scale_of_u = np.maximum(1.0, np.abs(u0))
     for c in (-1.0, 1.0, 7.5):
-        u = ReturnEstimator(policy, _memory(testbed, shift=c), cfg).evaluate(thetas).u_hat
+        u = values(ReturnEstimator(policy, _memory(testbed, shift=c), cfg))
         np.testing.assert_allclose((u - c * L - u0) / scale_of_u, 0.0, atol=1e-9, err_msg=f"shift {c}")
-    u = ReturnEstimator(policy, _memory(testbed, scale=3.0), cfg).evaluate(thetas).u_hat
+    u = values(ReturnEstimator(policy, _memory(testbed, scale=3.0), cfg))
     np.testing.assert_allclose((u - 3.0 * u0) / scale_of_u, 0.0, atol=1e-9, err_msg="scale 3")
 
 

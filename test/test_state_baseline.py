@@ -63,6 +63,24 @@ def test_the_state_baseline_lets_the_estimate_see_a_narrowing_of_sigma_near_the_
     assert abs(np.mean(diffs[True]) - gain) < 4 * sd[True] / np.sqrt(60) + 0.1 * gain, (np.mean(diffs[True]), gain)
 
 
+def test_the_search_starts_are_ranked_with_the_same_control_variate():
+    # three past policies near the optimum (closed form: the middle one is best by 0.010), 10 trials each:
+    # the raw returns' initial-state noise ranks the best policy first in about half of the memories,
+    # the trajectory estimate of R - V_0(s_0) (+ mean V_0) in all of them (session 24: isps's ascents
+    # started from a policy 0.010 worse than the best in memory, LQR's gap at 500 trials 6.5% against 0.3%)
+    thetas = np.array([lqr_theta(L, 0.01) for L in (-0.2, -0.39, -0.6)])
+    best = int(np.argmax(lqr_expected_return(thetas)))
+    rng = np.random.default_rng(3)
+    top = {False: 0, True: 0}
+    for _ in range(40):
+        mem = _memory(thetas, 10, rng)
+        for sb in top:
+            est = ReturnEstimator(TB.policy, mem, EstimatorConfig(state_baseline=sb))
+            assert est.state_baseline_degree == (2 if sb else 0)
+            top[sb] += int(np.argmax(est.rank_past_policies().u_hat)) == best
+    assert top[True] >= 38 and top[False] <= 30, top
+
+
 def test_state_values_are_exact_after_termination_bounded_and_equivariant():
     rng = np.random.default_rng(2)
     mem = _memory([np.array([0.0, 0.0, 0.0, 0.0, 0.0])], 30, rng, testbed="cartpole")
