@@ -226,8 +226,9 @@ class EstimatorConfig:
     gamma: float = 1.0
     #: per-decision only: subtract a state-value control variate V_t(s_t) (:func:`state_values`, a
     #: polynomial in the state fitted per step to the reward-to-go, its degree following the memory's
-    #: size), whose expectation under every theta is zero (docs/algorithm.md, "State-value control
-    #: variate"); False is the paper's estimator
+    #: size), whose expectation under every theta is zero, with the regression coefficient at the
+    #: policy run last where it removes at least CV_MIN_SHARE of that estimate's variance, else not at
+    #: all (docs/algorithm.md, "State-value control variate"); False is the paper's estimator
     state_baseline: bool = False
 
     def __post_init__(self):
@@ -301,8 +302,12 @@ class ReturnEstimator:
         np.add.at(self._step_rewards, (slice(None), step_of_reward), rewards)
         #: the theta-independent term of U_hat: mean_i V_0(s_i0) with the state baseline, else 0
         self._u_offset = 0.0
-        #: the polynomial degree of the state baseline in force (0: off, or too few trials for one)
+        #: the polynomial degree of the state baseline fitted (0: off, or too few trials for one)
         self.state_baseline_degree = 0
+        #: the coefficient of the state baseline in U_hat (0: the plain estimate; see control_variate_coefficient)
+        self.state_baseline_beta = 0.0
+        #: the share of the last policy's estimate variance the state baseline would remove (NaN: not fitted)
+        self.state_baseline_share = float("nan")
         if self.config.state_baseline:
             # U_hat = mean_i V_0(s_i0) + sum_t WIS_t(r_t - V_t(s_t) + V_{t+1}(s_{t+1})), V_T = 0:
             # the per-decision estimate of the temporal-difference residuals (docs/algorithm.md)
@@ -316,12 +321,23 @@ class ReturnEstimator:
                 target = FIT_ESS_PER_COEFFICIENT * state_value_coefficients(ds, degree)
                 fit_w = tempered_weights(self.mixture.log_p_policies[last] - self.mixture.log_q, target)
                 values = state_values(arr.states, self._step_rewards, arr.mask, fit_w, degree=degree)
-                self._u_offset = float(np.mean(values[:, 0]))
-                self._step_rewards = self._step_rewards - values
-                self._step_rewards[:, :-1] += values[:, 1:]
+                c = values.copy()
+                c[:, :-1] -= values[:, 1:]  # c_t = V_t - V_{t+1}: r_t - c_t is the residual
+                # its coefficient: the regression one at the policy run last, used where it removes
+                # at least CV_MIN_SHARE of that estimate's variance (a fit that explains less is noise)
+                theta_last = self.memory.policy_thetas[last]
+                log_p = np.cumsum(self.policy.trajectory_log_prob(theta_last, arr.states, arr.actions, arr.mask)
+                                  .reshape(N, T), axis=1)
+                beta, self.state_baseline_share = control_variate_coefficient(
+                    self._step_rewards, c, log_p - self.mixture.log_q_prefix)
+                if self.state_baseline_share < CV_MIN_SHARE:
+                    beta = 0.0
+                self._u_offset = beta * float(np.mean(values[:, 0]))
+                self._step_rewards = self._step_rewards - beta * c
             self.state_baseline_degree = degree
+            self.state_baseline_beta = beta if degree else 0.0
         #: the returns whose noise the standard errors measure, and which rank the search's starts:
-        #: R_i - V_0(s_i0) with the state baseline (whose sum over steps telescopes to that)
+        #: R_i - beta V_0(s_i0) with the state baseline (its residuals' sum over steps telescopes to that)
         self._se_returns = self._step_rewards.sum(axis=1) if self.config.state_baseline else self._returns
         self._within_sq = _within_policy_squared_deviations(self._se_returns, arr.policy_index)
         self._log_q_prefix = self.mixture.log_q_prefix
@@ -375,7 +391,7 @@ class ReturnEstimator:
         evaluation.  ``u_hat`` here is always the trajectory WIS estimate (eq. 5.1
         without baseline), whatever the configured form: it ranks search starts.
         With ``state_baseline`` it is the trajectory estimate of the same control
-        variate, mean_i V_0(s_i0) + WIS(R_i - V_0(s_i0)), the returns the standard error
+        variate, beta mean_i V_0(s_i0) + WIS(R_i - beta V_0(s_i0)), the returns the standard error
         measures too: on the raw returns the initial state's noise, which U_hat and the
         standard error no longer carry, ranked LQR policies by their trials' luck
         (docs/results.md, session 24).
@@ -642,11 +658,52 @@ class ReturnEstimator:
 
 #: the state-value fit's weights are tempered until their ESS reaches this many trials per coefficient
 FIT_ESS_PER_COEFFICIENT = 10.0
+#: the state baseline enters U_hat only where it removes at least this share of the variance of the
+#: estimate at the policy run last (control_variate_coefficient; docs/algorithm.md)
+CV_MIN_SHARE = 0.5
 
 
 def state_value_coefficients(ds: int, degree: int = 2) -> int:
     """Coefficients of :func:`state_values`' polynomial in a ds-dimensional state: 1 + ds (+ ds (ds + 1) / 2)."""
     return 1 + ds + (ds * (ds + 1) // 2 if degree == 2 else 0)
+
+
+def control_variate_coefficient(h: np.ndarray, c: np.ndarray, log_w_prefix: np.ndarray) -> tuple[float, float]:
+    """The coefficient beta of a control variate c in the per-decision estimate of h, and the variance it removes.
+
+    The per-decision weighted estimate of ``h - beta c`` at one policy has the delta-method
+    error ``sum_i e_i(beta)^2 / N^2`` (:attr:`Estimate.se`), with
+
+        e_i(beta) = a_i - beta b_i,   a_i = sum_t w~_it (h_it - mu_t),   b_i = sum_t w~_it (c_it - nu_t),
+
+    w~ the policy's prefix weights normalised per step (mean 1), mu_t and nu_t the weighted
+    step means.  The least-squares beta = sum a b / sum b^2 (the regression estimator of a
+    control variate's coefficient), clipped to [0, 1]: 0 is the estimate of h, 1 that of the
+    residuals h - c.  Since c_t = V_t - V_{t+1} telescopes, beta = 1 is the full state
+    baseline and beta in between the same mix of the two estimates.
+
+    Parameters
+    ----------
+    h, c : ndarray, shape (N, T)
+        Per-step rewards and the control variate.
+    log_w_prefix : ndarray, shape (N, T)
+        log w_it of the policy's prefixes (any constant offset per step).
+
+    Returns
+    -------
+    beta : float
+    share : float
+        1 - sum e(beta)^2 / sum e(0)^2, the share of the variance removed (0 where h has none).
+    """
+    w = normalized_weights(np.asarray(log_w_prefix, dtype=float).T, axis=-1)  # (T, N), mean 1 per step
+    h_tm, c_tm = np.asarray(h, dtype=float).T, np.asarray(c, dtype=float).T
+    a = np.sum(w * (h_tm - np.mean(w * h_tm, axis=1, keepdims=True)), axis=0)
+    b = np.sum(w * (c_tm - np.mean(w * c_tm, axis=1, keepdims=True)), axis=0)
+    aa, bb = float(a @ a), float(b @ b)
+    beta = float(np.clip(a @ b / bb, 0.0, 1.0)) if bb > 0 else 0.0
+    e = a - beta * b
+    share = 1.0 - float(e @ e) / aa if aa > 0 else 0.0
+    return beta, share
 
 
 def tempered_weights(log_w: np.ndarray, target: float) -> np.ndarray:

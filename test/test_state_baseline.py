@@ -9,7 +9,8 @@ docs/results.md), and for the properties of the fitted V.
 import numpy as np
 import pytest
 
-from isps_ros.estimators import EstimatorConfig, ReturnEstimator, state_values, tempered_weights
+from isps_ros.estimators import (CV_MIN_SHARE, EstimatorConfig, ReturnEstimator, control_variate_coefficient,
+                                 state_values, tempered_weights)
 from isps_ros.testbeds import make
 from isps_ros.testbeds.lqr import lqr_expected_return, lqr_theta
 from isps_ros.trial import TrialMemory
@@ -144,10 +145,49 @@ def test_the_degree_of_the_state_value_fit_follows_the_memory():
         off = ReturnEstimator(tb.policy, mem, EstimatorConfig())
         assert on.state_baseline_degree == degree, (n, on.state_baseline_degree)
         target = 0.05 * np.ones(tb.policy.n_params)
-        if degree == 0:
+        # unfitted, or fitted and explaining less than CV_MIN_SHARE of the variance: the plain estimate
+        if on.state_baseline_beta == 0.0:
             np.testing.assert_allclose(on.u_hat(target), off.u_hat(target), rtol=1e-12)
         else:
             assert on.u_hat(target) != off.u_hat(target)
+        assert (on.state_baseline_beta == 0.0) == (degree == 0 or on.state_baseline_share < CV_MIN_SHARE)
+
+
+def test_the_control_variate_coefficient_is_the_regression_one_clipped_to_0_1():
+    # h = k c + noise, c independent per step: with uniform weights e_i is the centred row sum, so beta is
+    # the least-squares slope of sum_t h on sum_t c and the share its R^2
+    rng = np.random.default_rng(5)
+    N, T = 400, 6
+    c = rng.standard_normal((N, T))
+    noise = 0.5 * rng.standard_normal((N, T))
+    flat = np.zeros((N, T))
+    for k in (0.3, 0.8, 1.0):
+        h = k * c + noise
+        beta, share = control_variate_coefficient(h, c, flat)
+        a, b = h.sum(1) - h.sum(1).mean(), c.sum(1) - c.sum(1).mean()
+        assert beta == pytest.approx(a @ b / (b @ b), rel=1e-12)
+        assert share == pytest.approx(1 - np.sum((a - beta * b) ** 2) / (a @ a), rel=1e-12)
+        assert abs(beta - k) < 0.1
+    assert control_variate_coefficient(2.0 * c + noise, c, flat)[0] == 1.0  # clipped: 1 is the full baseline
+    assert control_variate_coefficient(-c + noise, c, flat) == (0.0, 0.0)  # never a negative coefficient
+    beta, share = control_variate_coefficient(noise, c, flat)  # unrelated: no coefficient worth using
+    assert beta < 0.1 and share < 0.02
+    # the weights are the policy's prefix weights: a trial of zero weight never enters
+    log_w = np.zeros((N, T))
+    log_w[:200] = -np.inf
+    h = c.copy()
+    h[:200] = rng.standard_normal((200, T))
+    assert control_variate_coefficient(h, c, log_w) == pytest.approx((1.0, 1.0))
+
+
+def test_the_state_baseline_is_used_where_it_removes_the_noise_of_the_estimate():
+    # LQR near the optimum: the state carries most of the return's noise and the fit takes nearly all of it
+    rng = np.random.default_rng(6)
+    mem = _memory([lqr_theta(-0.39, 0.02)], 100, rng)
+    est = ReturnEstimator(TB.policy, mem, EstimatorConfig(state_baseline=True))
+    assert est.state_baseline_degree == 2
+    assert est.state_baseline_beta > 0.9 and est.state_baseline_share > 0.9, (est.state_baseline_beta,
+                                                                              est.state_baseline_share)
 
 
 @pytest.mark.parametrize("degree", [1, 2])
