@@ -14,9 +14,9 @@ The isps/ours comparison times ``learner.propose`` of each on the same 500-trial
 real trials (isps: its local search, and its GP step where it takes one), alternating
 the two so that machine load hits both alike; and isps once more with the per-decision
 standard error throughout (``se_form`` "per_decision"), so that both of the standard errors
-isps uses (before and after a run has improved, ``se_form_improved``) are timed; and isps with
-the state-value control variate (``state_baseline``, an option), whose fit every refresh of the
-estimator repeats; that refresh is also timed alone, without and with the option.
+isps uses (before and after a run has improved, ``se_form_improved``) are timed; and isps without
+the state-value control variate (``state_baseline``, on since session 24), whose fit every refresh of
+the estimator repeats; that refresh is also timed alone, without and with it.
 
 Prints a Markdown table; results are copied into docs/benchmarks.md.
 """
@@ -103,8 +103,8 @@ def propose_ratio(testbed: str, n_trials: int = 500, repeats: int = 5) -> dict:
     # isps's standard error is the per-decision one once a run has improved (se_form_improved), the
     # trajectory one before; this memory is one or the other, so time the other form too
     learners["isps_pd"] = make_learner("isps", policy, np.random.default_rng(0), se_form="per_decision")
-    # the state-value control variate (an option, off): its fit runs on every refresh of the estimator
-    learners["isps_sb"] = make_learner("isps", policy, np.random.default_rng(0), state_baseline=True)
+    # without the state-value control variate (on since session 24; its fit runs on every refresh)
+    learners["isps_nosb"] = make_learner("isps", policy, np.random.default_rng(0), state_baseline=False)
     for lr in learners.values():
         lr.propose(mem)  # builds the mixture cache (once per new batch in a run, not per call)
     times = {a: [] for a in learners}
@@ -118,10 +118,10 @@ def propose_ratio(testbed: str, n_trials: int = 500, repeats: int = 5) -> dict:
     d = {a: p.diagnostics for a, p in last.items()}
     return {"ours": med["ours"], "isps": med["isps"], "ratio": med["isps"] / med["ours"],
             "isps_pd": med["isps_pd"], "ratio_pd": med["isps_pd"] / med["ours"],
-            "isps_sb": med["isps_sb"], "ratio_sb": med["isps_sb"] / med["isps"],
+            "isps_nosb": med["isps_nosb"], "ratio_nosb": med["isps_nosb"] / med["ours"],
             "se_per_decision": bool(d["isps"]["se_per_decision"]),
             "global_step": d["isps"].get("global_step", 0.0),
-            "global_step_sb": d["isps_sb"].get("global_step", 0.0),
+            "global_step_nosb": d["isps_nosb"].get("global_step", 0.0),
             **refresh_times(mem, policy, repeats),
             "steps": {a: (int(d[a]["inner_iterations"]), int(d[a]["evaluations"])) for a in d}}
 
@@ -161,7 +161,7 @@ def main(argv=None):
     print()
     print("| memory | N trials | ours propose (s, median of 5) | isps propose (s) | isps / ours | "
           "accepted steps / U_hat evaluations: ours, isps | isps took a GP step | isps's standard error | "
-          "isps with the per-decision one throughout (s), / ours | isps with state_baseline (s), / isps, GP step | "
+          "isps with the per-decision one throughout (s), / ours | isps without state_baseline (s), / ours, GP step | "
           "estimator refresh (s): plain, state_baseline |")
     print("|---|---|---|---|---|---|---|---|---|---|---|")
     for tb in (["acrobot"] if args.quick or args.isps else ["cartpole", "acrobot"]):
@@ -170,7 +170,7 @@ def main(argv=None):
         print(f"| {tb} | 500 | {r['ours']:.3f} | {r['isps']:.3f} | {r['ratio']:.2f} | "
               f"{st['ours'][0]} / {st['ours'][1]}, {st['isps'][0]} / {st['isps'][1]} | {'yes' if r['global_step'] else 'no'} | "
               f"{'per-decision' if r['se_per_decision'] else 'trajectory'} | {r['isps_pd']:.3f}, {r['ratio_pd']:.2f} | "
-              f"{r['isps_sb']:.3f}, {r['ratio_sb']:.2f}, {'yes' if r['global_step_sb'] else 'no'} | "
+              f"{r['isps_nosb']:.3f}, {r['ratio_nosb']:.2f}, {'yes' if r['global_step_nosb'] else 'no'} | "
               f"{r['refresh']:.3f}, {r['refresh_sb']:.3f} |")
     print()
     if args.isps:

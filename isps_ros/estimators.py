@@ -247,7 +247,8 @@ class EstimatorConfig:
         if not 0.0 < self.gamma <= 1.0:
             raise ValueError(f"gamma must be in (0, 1], got {self.gamma!r}")
         if self.state_baseline and self.estimate != "per_decision":
-            raise ValueError("state_baseline needs estimate 'per_decision' (it weights V_t(s_t) by prefix ratios)")
+            raise ValueError("state_baseline needs estimate 'per_decision' (it weights V_t(s_t) by prefix ratios);"
+                             " set state_baseline False for the trajectory estimate")
 
 
 class ReturnEstimator:

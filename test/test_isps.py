@@ -170,9 +170,12 @@ def test_se_form_is_validated():
     assert make_config("isps", se_form="per_decision").se_form == "per_decision"
     with pytest.raises(ValueError, match="se_form_improved"):
         make_config("isps", se_form_improved="bootstrap")
+    with pytest.raises(ValueError, match="state_baseline needs estimate 'per_decision'"):
+        make_config("isps", estimate="trajectory")  # isps's default state_baseline is True
     with pytest.raises(ValueError, match="se_form_improved 'per_decision' needs estimate 'per_decision'"):
-        make_config("isps", estimate="trajectory")  # the default se_form_improved is per_decision
-    assert make_config("isps", estimate="trajectory", se_form_improved="trajectory").estimate == "trajectory"
+        make_config("isps", estimate="trajectory", state_baseline=False)  # the default se_form_improved is per_decision
+    assert make_config("isps", estimate="trajectory", se_form_improved="trajectory",
+                       state_baseline=False).estimate == "trajectory"
 
 
 # -- the trust region ----------------------------------------------------------------------------

@@ -150,6 +150,13 @@ more batches of the first policy, so that whether the guard applies, and its ref
 than one batch.  With one more batch, acrobot lost 11.7 ± 9.2 at 500 trials and 4 of 80 runs ended
 below their start instead of 3.
 
+The estimate carries a state-value control variate (``state_baseline``, on since session 24; ``ours``
+keeps the paper's estimate): a fitted V_t(s_t) subtracted from the per-decision estimate with the
+regression coefficient at the policy run last, where that removes at least half of the estimate's
+variance (:func:`isps_ros.estimators.control_variate_coefficient`).  Near LQR's optimum the return's
+noise is the state's, the standard error falls 10-20 times, and the lower bound can follow sigma down;
+on cartpole and mountain car the fit removes less than half and U_hat is the paper's.
+
 The final policy (:meth:`recommend`, what the run hands over) is never a global step: it
 is the local search's best lower bound, or with ``recommend_coverage`` (off) the best of that
 answer and the past policies by a bound that also counts the trajectories the memory does not
@@ -187,6 +194,9 @@ class ISPSConfig(SearchConfig):
 
     #: ESS every proposal must reach (a floor for the estimate's validity; the trust region is the KL ball)
     ess_threshold: float = 2.0
+    #: the state-value control variate, with its regression coefficient where it removes at least half
+    #: of the estimate's variance (EstimatorConfig.state_baseline; docs/results.md, session 24)
+    state_baseline: bool = True
     #: Armijo halvings per line search (the first trial step is on the trust region's boundary)
     max_backtracks: int = 5
     #: pessimism: the objective is U_hat - lcb_lambda * se(theta) (Estimate.se, a standard error of U_hat)
