@@ -301,7 +301,7 @@ class ReturnEstimator:
         # per-decision: sum rewards into their prefix step (rewards past T fold into step T-1)
         self._step_rewards = np.zeros((N, T))
         np.add.at(self._step_rewards, (slice(None), step_of_reward), rewards)
-        #: the theta-independent term of U_hat: mean_i V_0(s_i0) with the state baseline, else 0
+        #: the theta-independent term of U_hat: beta mean_i V_0(s_i0) with the state baseline, else 0
         self._u_offset = 0.0
         #: the polynomial degree of the state baseline fitted (0: off, or too few trials for one)
         self.state_baseline_degree = 0
@@ -310,8 +310,8 @@ class ReturnEstimator:
         #: the share of the last policy's estimate variance the state baseline would remove (NaN: not fitted)
         self.state_baseline_share = float("nan")
         if self.config.state_baseline:
-            # U_hat = mean_i V_0(s_i0) + sum_t WIS_t(r_t - V_t(s_t) + V_{t+1}(s_{t+1})), V_T = 0:
-            # the per-decision estimate of the temporal-difference residuals (docs/algorithm.md)
+            # U_hat = beta mean_i V_0(s_i0) + sum_t WIS_t(r_t - beta (V_t(s_t) - V_{t+1}(s_{t+1}))), V_T = 0:
+            # at beta = 1 the per-decision estimate of the temporal-difference residuals (docs/algorithm.md)
             # fitted where the search looks: the trials weighted for the policy run last, tempered
             # until there are FIT_ESS_PER_COEFFICIENT trials per coefficient
             # (the richest polynomial with that many trials: quadratic, else linear, else none)
