@@ -145,12 +145,11 @@ def test_the_degree_of_the_state_value_fit_follows_the_memory():
         off = ReturnEstimator(tb.policy, mem, EstimatorConfig())
         assert on.state_baseline_degree == degree, (n, on.state_baseline_degree)
         target = 0.05 * np.ones(tb.policy.n_params)
-        # unfitted, or fitted and explaining less than CV_MIN_SHARE of the variance: the plain estimate
-        if on.state_baseline_beta == 0.0:
-            np.testing.assert_allclose(on.u_hat(target), off.u_hat(target), rtol=1e-12)
-        else:
-            assert on.u_hat(target) != off.u_hat(target)
+        # unfitted, or (here, shares 0 and 0.27) fitted and explaining less than CV_MIN_SHARE of the variance:
+        # the plain estimate; where the coefficient is used, see the LQR test below
         assert (on.state_baseline_beta == 0.0) == (degree == 0 or on.state_baseline_share < CV_MIN_SHARE)
+        assert on.state_baseline_beta == 0.0
+        np.testing.assert_allclose(on.u_hat(target), off.u_hat(target), rtol=1e-12)
 
 
 def test_the_control_variate_coefficient_is_the_regression_one_clipped_to_0_1():
@@ -188,6 +187,13 @@ def test_the_state_baseline_is_used_where_it_removes_the_noise_of_the_estimate()
     assert est.state_baseline_degree == 2
     assert est.state_baseline_beta > 0.9 and est.state_baseline_share > 0.9, (est.state_baseline_beta,
                                                                               est.state_baseline_share)
+    # and it is in U_hat: the estimate moves, and its standard error at the policy falls by more than half
+    plain = ReturnEstimator(TB.policy, mem, EstimatorConfig(), se_form="per_decision")
+    est.se_form = "per_decision"
+    theta = mem.policy_thetas[0]
+    on, off = est.evaluate(theta), plain.evaluate(theta)
+    assert on.u_hat[0] != off.u_hat[0]
+    assert on.se[0] < 0.5 * off.se[0], (on.se[0], off.se[0])
 
 
 @pytest.mark.parametrize("degree", [1, 2])
