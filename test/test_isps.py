@@ -342,13 +342,51 @@ def test_the_standard_error_is_the_per_decision_one_once_the_run_has_improved(im
 ])
 def test_global_step_gate(monkeypatch, gate, improved, ei, global_step):
     mem = _lqr_memory([THETA0])
-    cfg = make_config("isps", explore_ei=0.01, explore_gate=gate, explore_below=1e9)  # the local step always stalls
+    cfg = make_config("isps", explore_ei=0.01, explore_gate=gate, explore_below=1e9,  # the local step always stalls
+                      gp_refine=False)  # (on, an improved LQR run only refines: the test below)
     learner = TrustRegionISPSLearner(TB.policy, cfg, np.random.default_rng(0))
     monkeypatch.setattr(learner, "_global_step", lambda m: (np.array(THETA0, float) + 0.1, -1.0, ei, None))
     monkeypatch.setattr(learner, "improved", lambda m: improved)
     p = learner.propose(mem)
     assert p.diagnostics["global_step"] == global_step
     assert p.diagnostics["improved"] == float(improved)
+
+
+@pytest.mark.parametrize("refine, improved, escape_allowed, radius, global_step", [
+    (True, True, False, 1.0, 0.0),   # improved with a good best (or no bound known): only the local step
+    (True, True, False, 4.0, 0.0),   # ... also with a trust region grown beyond its initial radius
+    (True, True, False, 0.5, 1.0),   # a trust region shrunk below it (local predictions failed): the GP step
+    (True, True, True, 1.0, 1.0),    # improved, but the best still low in the return's range: the GP step
+    (True, False, False, 1.0, 1.0),  # not yet improved: the GP step
+    (False, True, False, 1.0, 1.0),  # off: the gate alone decides
+])
+def test_gp_refine_takes_only_local_steps_once_improved_with_a_good_best(monkeypatch, refine, improved,
+                                                                        escape_allowed, radius, global_step):
+    mem = _lqr_memory([THETA0])
+    cfg = make_config("isps", explore_ei=0.01, explore_below=1e9, gp_escape=False, gp_refine=refine)
+    learner = TrustRegionISPSLearner(TB.policy, cfg, np.random.default_rng(0))
+    learner.radius = radius * cfg.tr_radius
+    calls = []
+    monkeypatch.setattr(learner, "_global_step", lambda m: calls.append(m) or (np.array(THETA0, float) + 0.1, -1.0,
+                                                                              1e3, None))
+    monkeypatch.setattr(learner, "improved", lambda m: improved)
+    monkeypatch.setattr(learner, "escape_allowed", lambda m: escape_allowed)
+    p = learner.propose(mem)
+    assert p.diagnostics["global_step"] == global_step
+    assert p.diagnostics["gp_refine"] == float(refine and improved and not escape_allowed and radius >= 1.0)
+    assert len(calls) == int(global_step)  # a refining run does not even fit the GP
+    if not global_step:
+        np.testing.assert_array_equal(p.theta, learner.last_result.theta)
+
+
+def test_gp_refine_follows_the_real_improved_and_escape_rules():
+    """On LQR (no step-reward bound, so never an escape) a run refines exactly once it has improved."""
+    mem = _lqr_memory([THETA0])
+    learner = TrustRegionISPSLearner(TB.policy, make_config("isps"), np.random.default_rng(0))
+    assert learner.escape_allowed(mem) is False
+    assert learner.refining(mem, improved=True) is True
+    assert learner.refining(mem, improved=False) is False
+    assert learner.refining(mem, improved=learner.improved(mem)) is learner.improved(mem)
 
 
 @pytest.mark.parametrize("gp_plugin, plugin", [(False, False), (False, True), (True, False)])
@@ -402,7 +440,8 @@ def test_gp_escape_below_escapes_only_while_the_best_mean_is_low_in_the_return_r
 def test_gp_escape_below_never_escapes_where_no_bound_is_known(monkeypatch):
     mem = _lqr_memory([THETA0])
     for f, allowed in ((1.0, True), (0.999, False)):  # LQR declares no step reward bound
-        cfg = make_config("isps", explore_ei=0.01, explore_below=1e9, gp_escape=True, gp_escape_below=f)
+        cfg = make_config("isps", explore_ei=0.01, explore_below=1e9, gp_escape=True, gp_escape_below=f,
+                          gp_refine=False)  # (on, the run refines where the escape is refused)
         learner = TrustRegionISPSLearner(TB.policy, cfg, np.random.default_rng(0))
         box_theta = np.array(THETA0, float) - 3.0
         monkeypatch.setattr(learner, "_global_step", lambda m, region=None, plugin=None: (
@@ -603,7 +642,8 @@ def test_global_step_searches_the_safe_set_relative_to_the_first_policy(monkeypa
     monkeypatch.setattr(PolicyGP, "maximise_ei", lambda gp, rng, **kw: None)
     theta, predicted, ei, rep = learner._global_step(mem)
     assert theta is None and ei == 0.0 and rep is None
-    stalled = TrustRegionISPSLearner(TB.policy, dataclasses.replace(cfg, explore_below=1e9), np.random.default_rng(0))
+    stalled = TrustRegionISPSLearner(TB.policy, dataclasses.replace(cfg, explore_below=1e9, gp_refine=False),
+                                     np.random.default_rng(0))  # (on, this improved LQR memory only refines)
     stalled._replicate = True
     p = stalled.propose(mem)
     assert p.diagnostics["gp_safe_empty"] == 1.0 and p.diagnostics["global_step"] == 0.0
@@ -922,21 +962,24 @@ def test_isps_leaves_a_failing_cartpole_start_once_a_few_steps_of_survival_are_n
     assert (best > -300) == (improve_fraction > 0), [round(r.mean_return, 1) for r in reports]
 
 
-@pytest.mark.parametrize("se_form_improved", ["trajectory", "per_decision"])
-def test_isps_does_not_return_to_an_unstable_lqr_gain_once_it_has_improved(se_form_improved):
+@pytest.mark.parametrize("se_form_improved, gp_refine", [("trajectory", False), ("per_decision", False),
+                                                          ("trajectory", True), ("per_decision", True)])
+def test_isps_does_not_return_to_an_unstable_lqr_gain_once_it_has_improved(se_form_improved, gp_refine):
     # the grid's run from pool policy 8 with learner seed 5 (docs/results.md, out of sample):
     # before the incumbent's cap its GP steps went back to the unstable gain of iteration 11
     # (|A + L| > 1) at iterations 39, 41 and 43.  With the trajectory standard error throughout
-    # (session 9's isps) the run still meets that gain at iteration 11; with the default it meets none
+    # (session 9's isps) and GP steps once improved (gp_refine off) the run still meets that gain at
+    # iteration 11; with the per-decision one, or a run that only refines once improved, it meets none
     from isps_ros.experiment import run_metadata
     from isps_ros.testbeds.lqr import A_DYN, lqr_gain
 
     meta = run_metadata("lqr", "isps", 8, 5, 50, 10)
     reports = run_in_process("lqr", "isps", theta0=meta["theta0"], iterations=50, trials_per_iteration=10, seed=5,
                              sim_seed=meta["sim_seed"], per_trial=False,
-                             config=make_config("isps", trials_per_iteration=10, se_form_improved=se_form_improved))
+                             config=make_config("isps", trials_per_iteration=10, se_form_improved=se_form_improved,
+                                                gp_refine=gp_refine))
     unstable = np.abs(A_DYN + np.array([lqr_gain(r.theta[0]) for r in reports])) > 1
-    assert np.flatnonzero(unstable).tolist() == ([10] if se_form_improved == "trajectory" else [])
+    assert np.flatnonzero(unstable).tolist() == ([10] if se_form_improved == "trajectory" and not gp_refine else [])
 
 def test_isps_takes_its_trust_region_back_on_resume():
     sessions = []

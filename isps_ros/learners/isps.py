@@ -132,6 +132,20 @@ refine that plateau to the end while box-wide Bayesian optimisation found the be
 a good run (acrobot's best batches near 0, LQR with no known bound) never escapes, so the
 escape cannot send it to the box's unstable or falling policies (diagnostic ``gp_escape``).
 
+A run that has improved and whose best is good only refines (``gp_refine``, session 25): where the
+escape is not allowed (the best past mean above the bottom three quarters of the range, or no bound
+known), the run has improved on its first policy, and the trust region is at least as large as it
+started (``tr_radius``: its local predictions have held at least as often as they failed), every
+proposal is the local step.  The EI gate measures the GP's expected improvement in standard errors of
+U_hat, and with the state-value control variate (below) that standard error fell 10-20 times near LQR's
+optimum, so GP steps with an EI of 1e-4..0.4 return units passed it; the GP, fitted over means from
+-250 to -0.13, still sees a large upside there and its steps realised worse than the local ones (LQR
+iterations 16-20: -0.154 against -0.133, closed form).  Without them LQR's gap at 200 trials fell from
+9.2% to 2.0%.  The radius condition keeps acrobot's GP steps: there the local predictions fail (a lucky
+batch near 0 among falling ones; the radius shrinks to 0.5-0.125) while the GP's steps around the
+incumbent carry the run, and refining without it cost acrobot 10.0 +- 5.6 over 60 runs
+(docs/results.md, session 25).
+
 A model-free guard keeps a good start from being left worse (``guard``, on since session 20): the GP and the
 importance weights both miss the falls that make acrobot's good starts worse (the GP steps' optimism,
 the missing mass below), but the realised returns do not.  Where the first policy is good (its mean in
@@ -278,6 +292,12 @@ class ISPSConfig(SearchConfig):
     #: a run whose best is still in the bottom of the range keeps searching the whole box, one whose best is
     #: good refines it (1: at any best, also where no bound is known; below 1 no escape where none is known)
     gp_escape_below: float = 0.75
+    #: once the run has improved on its first policy (see improved) and its best is good -- where gp_escape_below
+    #: no longer lets the escape search the whole box: the best past mean above the bottom gp_escape_below of the
+    #: return's range, or anywhere where no bound is known -- and while the trust region is at least tr_radius,
+    #: the proposal is the local step: no global step (session 25: near LQR's optimum the GP steps realised
+    #: worse than the local ones)
+    gp_refine: bool = True
     #: the GP's expected improvement is over its best posterior mean at the past policies (plug-in EI) instead
     #: of their best observed mean, which with 10-trial batches is an upward-biased pick
     gp_plugin: bool = False
@@ -560,7 +580,8 @@ class TrustRegionISPSLearner(Learner):
     def propose(self, memory: TrialMemory) -> Proposal:
         """The local step, unless its lower bound gains less than ``explore_below`` standard errors
         and the GP expects at least ``explore_ei`` standard errors of improvement (before the run has
-        improved: any positive improvement): then the GP step."""
+        improved: any positive improvement): then the GP step.  A run that only refines (:meth:`refining`)
+        takes the local step."""
         self._calibrate(memory)
         self._calibrate_region(memory)
         self.guard_update(memory)
@@ -589,7 +610,9 @@ class TrustRegionISPSLearner(Learner):
             return Proposal(theta, self.config.trials_per_iteration, d)
         d.update({"guard_fallback": 0.0, "guard_strikes": float(self.strikes), "guard_wait": float(self.guard_wait)})
         harm_stop = 0 < self.config.explore_harm <= self.harm
-        if not gain >= self.config.explore_below * se0 and memory.n_trials >= 2 and not harm_stop:
+        refine = self.refining(memory, improved)
+        d.update({"gp_refine": float(refine), "improved": float(improved)})
+        if not gain >= self.config.explore_below * se0 and memory.n_trials >= 2 and not harm_stop and not refine:
             theta, predicted, ei, rep = self._global_step(memory)
             gated = self.gated(improved)
             escape = 0.0
@@ -706,6 +729,15 @@ class TrustRegionISPSLearner(Learner):
             return False
         _, means, _ = self.policy_means(memory)
         return bool(np.max(means) < worst + f * (upper - worst))
+
+    def refining(self, memory: TrialMemory, improved: bool) -> bool:
+        """Does the run only refine (``gp_refine``): has it improved on its first policy (``improved``, from
+        :meth:`improved`) with a best past mean that :meth:`escape_allowed` no longer counts as low in the
+        return's range, and is the trust region at least as large as it started (``tr_radius``: the local
+        model's predictions have not failed more often than they held)?  Then every proposal is the local
+        step."""
+        return bool(self.config.gp_refine and memory.n_trials >= 2 and improved and self.radius >= self.config.tr_radius
+                    and not self.escape_allowed(memory))
 
     def _prepare_search(self, memory: TrialMemory) -> bool:
         """Hand the search the trust region's radius and the standard error for the run's state (se_form*).
