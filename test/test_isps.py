@@ -380,13 +380,15 @@ def test_gp_refine_takes_only_local_steps_once_improved_with_a_good_best(monkeyp
 
 
 def test_gp_refine_follows_the_real_improved_and_escape_rules():
-    """On LQR (no step-reward bound, so never an escape) a run refines exactly once it has improved."""
+    """On LQR (no step-reward bound, so never an escape) a run refines once it has improved, while its trust
+    region is at least as large as it started."""
     mem = _lqr_memory([THETA0])
     learner = TrustRegionISPSLearner(TB.policy, make_config("isps"), np.random.default_rng(0))
     assert learner.escape_allowed(mem) is False
     assert learner.refining(mem, improved=True) is True
     assert learner.refining(mem, improved=False) is False
-    assert learner.refining(mem, improved=learner.improved(mem)) is learner.improved(mem)
+    learner.radius = 0.5 * learner.config.tr_radius  # the trust region shrank: the GP step stays available
+    assert learner.refining(mem, improved=True) is False
 
 
 @pytest.mark.parametrize("gp_plugin, plugin", [(False, False), (False, True), (True, False)])
