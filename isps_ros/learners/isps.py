@@ -135,8 +135,8 @@ escape cannot send it to the box's unstable or falling policies (diagnostic ``gp
 A run that has improved and whose best is good only refines (``gp_refine``, session 25): where the
 escape is not allowed (the best past mean above the bottom three quarters of the range, or no bound
 known), the run has improved on its first policy, and the trust region is at least as large as it
-started (``tr_radius``: its local predictions have held at least as often as they failed), every
-proposal is the local step.  The EI gate measures the GP's expected improvement in standard errors of
+started (``tr_radius``: it has grown after predictions that held at least as often as it shrank after
+ones that failed), every proposal is the local step.  The EI gate measures the GP's expected improvement in standard errors of
 U_hat, and with the state-value control variate (below) that standard error fell 10-20 times near LQR's
 optimum, so GP steps with an EI of 1e-4..0.4 return units passed it; the GP, fitted over means from
 -250 to -0.13, still sees a large upside there and its steps realised worse than the local ones (LQR
@@ -623,7 +623,7 @@ class TrustRegionISPSLearner(Learner):
                 if t2 is not None and ei2 >= self.config.explore_ei * se0:
                     theta, predicted, ei, rep, escape = t2, p2, ei2, None, 1.0
             d["gp_escape"] = escape
-            d.update({"gp_predicted": predicted, "gp_ei": ei, "improved": float(improved),
+            d.update({"gp_predicted": predicted, "gp_ei": ei,
                       "gp_safe_empty": float(theta is None)})  # nothing safe in the region: the local step
             if theta is not None and ((not gated and ei > 0) or (gated and ei >= self.config.explore_ei * se0)):
                 _, means, sems = self.policy_means(memory)
@@ -733,9 +733,9 @@ class TrustRegionISPSLearner(Learner):
     def refining(self, memory: TrialMemory, improved: bool) -> bool:
         """Does the run only refine (``gp_refine``): has it improved on its first policy (``improved``, from
         :meth:`improved`) with a best past mean that :meth:`escape_allowed` no longer counts as low in the
-        return's range, and is the trust region at least as large as it started (``tr_radius``: the local
-        model's predictions have not failed more often than they held)?  Then every proposal is the local
-        step."""
+        return's range, and is the trust region at least as large as it started (``tr_radius``: it has grown
+        after predictions that held at least as often as it shrank after ones that failed)?  Then every proposal
+        is the local step."""
         return bool(self.config.gp_refine and memory.n_trials >= 2 and improved and self.radius >= self.config.tr_radius
                     and not self.escape_allowed(memory))
 
