@@ -831,6 +831,36 @@ def test_radius_shrinks_after_an_over_optimistic_prediction_and_grows_after_a_ke
     assert inside.radius == pytest.approx(r0)
 
 
+@pytest.mark.parametrize("refining", [False, True])
+def test_a_refining_proposal_whose_prediction_held_grows_the_radius_by_tr_refine_factor(refining):
+    mem = _lqr_memory([THETA0])
+    realised = float(np.mean(mem.returns()))
+    se = float(np.std(mem.returns(), ddof=1) / np.sqrt(mem.n_trials))
+    cfg = make_config("isps")
+    assert cfg.tr_refine_factor > cfg.tr_factor  # the default: a refining run's radius grows faster (session 26)
+    kept = cfg.tr_refine_factor if refining else cfg.tr_factor
+    for predicted, grown in ((realised, kept), (realised + 5 * se, 1 / cfg.tr_factor)):  # kept; failed
+        learner = TrustRegionISPSLearner(TB.policy, cfg, np.random.default_rng(0))
+        learner._last, learner._last_refining = (np.array(THETA0, float), predicted, cfg.tr_radius), refining
+        learner._calibrate(mem)
+        assert learner.radius == pytest.approx(grown * cfg.tr_radius)  # a failed prediction shrinks it either way
+
+
+def test_propose_records_whether_its_local_step_was_refining_and_resume_takes_it_back(monkeypatch):
+    mem = _lqr_memory([THETA0])
+    for refine in (False, True):
+        learner = TrustRegionISPSLearner(TB.policy, make_config("isps", explore_below=-1e9), np.random.default_rng(0))
+        monkeypatch.setattr(learner, "refining", lambda m, improved, r=refine: r)
+        p = learner.propose(mem)
+        assert p.diagnostics["global_step"] == 0.0 and learner._last_refining is refine
+        values = {**p.diagnostics, **{f"theta_{n}": float(v) for n, v in zip(TB.policy.param_names, p.theta)}}
+        fresh = TrustRegionISPSLearner(TB.policy, make_config("isps"), np.random.default_rng(0))
+        fresh.restore(values)
+        assert fresh._last is not None and fresh._last_refining is refine
+    with pytest.raises(ValueError, match="tr_refine_factor"):
+        make_config("isps", tr_refine_factor=0.5)
+
+
 # -- the GP surrogate ----------------------------------------------------------------------------
 
 

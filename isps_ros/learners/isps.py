@@ -45,7 +45,8 @@ and changes three things:
    chose them, in standard errors of R_bar: z = (R_bar - U_hat) / se(R_bar).
    z < -``tr_z`` (the model was trusted too far): the radius shrinks by ``tr_factor``;
    z > -1 with the proposal on the region's boundary (its KL at least ``tr_boundary`` of
-   the radius; the prediction held): it grows.
+   the radius; the prediction held): it grows, by ``tr_factor`` or, where that proposal was
+   refining (``gp_refine``, below), by ``tr_refine_factor`` (4: session 26).
    This is the ratio test of classic trust-region methods (Nocedal and Wright, Alg. 4.1)
    made noise-aware: with 10 trials per batch the plain ratio of actual to predicted
    improvement is mostly noise.
@@ -144,7 +145,13 @@ iterations 16-20: -0.154 against -0.133, closed form).  Without them LQR's gap a
 9.2% to 2.0%.  The radius condition keeps acrobot's GP steps: there the local predictions fail (a lucky
 batch near 0 among falling ones; the radius shrinks to 0.5-0.125) while the GP's steps around the
 incumbent carry the run, and refining without it cost acrobot 10.0 +- 5.6 over 60 runs
-(docs/results.md, session 25).
+(docs/results.md, session 25).  While a run refines, a prediction that held grows the radius by
+``tr_refine_factor`` (4) instead of ``tr_factor`` (2): the local step is then the only step, and where
+its predictions keep holding (LQR) it reaches the optimum in fewer batches, while where they fail
+(acrobot's falls) the radius shrinks by ``tr_factor`` as before, and refining stops once it is below
+``tr_radius`` (session 26, seeds 0-5: LQR's gap at 200 trials 1.77% -> 1.23% over seeds 0-3, cartpole
++0.9 +- 1.1, acrobot +7.1 +- 3.7 over seeds 2-5 and +13.8 +- 7.1 over seeds 0-1, the same runs below
+their start; docs/results.md).
 
 A model-free guard keeps a good start from being left worse (``guard``, on since session 20): the GP and the
 importance weights both miss the falls that make acrobot's good starts worse (the GP steps' optimism,
@@ -229,6 +236,9 @@ class ISPSConfig(SearchConfig):
     tr_max_radius: float = 100.0
     #: factor by which the radius shrinks or grows
     tr_factor: float = 2.0
+    #: factor by which the radius grows after a refining proposal (gp_refine) whose prediction held: a run that
+    #: only refines takes its local steps as far as its predictions keep holding (session 26)
+    tr_refine_factor: float = 4.0
     #: shrink when the realised mean is this many standard errors below the prediction
     tr_z: float = 2.0
     #: take a global step (GP expected improvement) when the local step's LCB gain is below this many standard errors
@@ -361,6 +371,8 @@ class ISPSConfig(SearchConfig):
             raise ValueError("need 0 < tr_min_radius <= tr_radius <= tr_max_radius")
         if not self.tr_factor > 1:
             raise ValueError(f"tr_factor must be > 1, got {self.tr_factor!r}")
+        if not self.tr_refine_factor >= 1:
+            raise ValueError(f"tr_refine_factor must be >= 1, got {self.tr_refine_factor!r}")
         if int(self.explore_harm) != self.explore_harm or self.explore_harm < 0:
             raise ValueError(f"explore_harm must be an integer >= 0, got {self.explore_harm!r}")
         if not self.gp_grow_z >= 0:
@@ -499,6 +511,8 @@ class TrustRegionISPSLearner(Learner):
         self.radius = float(config.tr_radius)
         #: the last local proposal: theta, the U_hat predicted for it, its KL from the ascent's start
         self._last: tuple[np.ndarray, float, float] | None = None
+        #: was that proposal refining (gp_refine): its kept prediction grows the radius by tr_refine_factor
+        self._last_refining = False
         #: the last calibration: (realised mean, z score) or None
         self.last_calibration: tuple[float, float] | None = None
         self.last_result = None
@@ -529,7 +543,8 @@ class TrustRegionISPSLearner(Learner):
         if z < -cfg.tr_z:  # significantly worse than predicted: the model was trusted too far
             self.radius = max(self.radius / cfg.tr_factor, cfg.tr_min_radius)
         elif z > -1.0 and divergence >= cfg.tr_boundary * self.radius:  # as good as predicted, at the boundary
-            self.radius = min(self.radius * cfg.tr_factor, cfg.tr_max_radius)
+            factor = cfg.tr_refine_factor if self._last_refining else cfg.tr_factor
+            self.radius = min(self.radius * factor, cfg.tr_max_radius)
 
     def restore(self, values: dict) -> None:
         """Take back the trust-region state from the last recorded progress values (resume)."""
@@ -567,6 +582,7 @@ class TrustRegionISPSLearner(Learner):
             return
         if np.isfinite(pred) and np.isfinite(div):
             self._last = (theta, pred, div)
+            self._last_refining = values.get("gp_refine") == 1.0  # older bags: not recorded, so not refining
 
     def _theta_of(self, values: dict) -> np.ndarray | None:
         """The policy (n,) of recorded progress values (``theta_<name>``); None where one is missing or not finite."""
@@ -645,6 +661,7 @@ class TrustRegionISPSLearner(Learner):
         div = float(self.search.divergence(est, result.theta)[0]) if result.inner_iterations else 0.0
         d["gp_replicate_next"] = float(self._replicate)
         self._last = (np.array(result.theta), float(result.u_hat), div)
+        self._last_refining = refine
         self._last_step = np.array(result.theta)
         d.update({"global_step": 0.0, "predicted": float(result.u_hat), "tr_divergence": div})
         return Proposal(result.theta, self.config.trials_per_iteration, d)
