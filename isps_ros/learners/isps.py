@@ -149,7 +149,7 @@ incumbent carry the run, and refining without it cost acrobot 10.0 +- 5.6 over 6
 ``tr_refine_factor`` (4) instead of ``tr_factor`` (2): the local step is then the only step, and where
 its predictions keep holding (LQR) it reaches the optimum in fewer batches, while where they fail
 (acrobot's falls) the radius shrinks by ``tr_factor`` as before, and refining stops once it is below
-``tr_radius`` (session 26, seeds 0-5: LQR's gap at 200 trials 1.77% -> 1.23% over seeds 0-3, cartpole
+``tr_radius`` (session 26, seeds 0-5: LQR's gap at 200 trials 1.76% -> 1.19% over seeds 0-3, cartpole
 +0.9 +- 1.1, acrobot +7.1 +- 3.7 over seeds 2-5 and +13.8 +- 7.1 over seeds 0-1, the same runs below
 their start; docs/results.md).
 
