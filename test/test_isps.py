@@ -752,6 +752,44 @@ def test_guard_takes_a_strike_back_on_a_full_window_not_below_and_judges_no_wind
     assert len(learner._window) == 4 and learner._last_step is not None
 
 
+def test_guard_best_judges_an_improved_run_by_its_best_policy_and_re_runs_that(monkeypatch):
+    """guard_best: a bad first policy (about -40, below the guard's quarter), then a good one (THETA0, about -12),
+    then a window of five bad steps: a strike against the best policy's mean, and the re-run is the best policy,
+    predicted at its own trials' mean; resume takes the pending re-run back.  Off, the window is not judged."""
+    mem = _lqr_memory([BAD[0], THETA0] + BAD[1:6])
+    off = _guarded(monkeypatch)
+    assert not off.guard_applies(mem) and off.improved(mem)
+    off._window, off._last_step = [2, 3, 4, 5], np.array(BAD[5], float)
+    off.guard_update(mem)
+    assert (off.strikes, off.guard_wait) == (0, 0)
+    learner = _guarded(monkeypatch, guard_best=True)
+    learner.strikes, learner._window, learner._last_step = 1, [2, 3, 4, 5], np.array(BAD[5], float)
+    assert learner.guard_reference(mem) == (1, True)
+    learner.guard_update(mem)
+    assert (learner.strikes, learner.guard_wait) == (2, 2)
+    np.testing.assert_array_equal(learner._guard_theta, THETA0)
+    p = learner.propose(mem)
+    np.testing.assert_array_equal(p.theta, THETA0)  # the best policy, run again
+    R1 = mem.returns()[mem.arrays().policy_index == 1]
+    d = p.diagnostics
+    assert (d["guard_fallback"], d["guard_reference"], d["guard_wait"]) == (1.0, 1.0, 1.0)
+    assert d["predicted"] == pytest.approx(R1.mean())
+    fresh = _guarded(monkeypatch, guard_best=True)
+    fresh.restore({**d, **{f"theta_{n}": v for n, v in zip(TB.policy.param_names, p.theta)}})
+    np.testing.assert_array_equal(fresh._guard_theta, THETA0)
+    again = _lqr_memory([BAD[0], THETA0] + BAD[1:6] + [THETA0])
+    for q in (learner.propose(again), fresh.propose(again)):  # the second and last re-run, then steps again
+        np.testing.assert_array_equal(q.theta, THETA0)
+        assert q.diagnostics["guard_wait"] == 0.0
+    assert learner._guard_theta is None and fresh._guard_theta is None
+    assert learner.propose(again).diagnostics["guard_fallback"] == 0.0
+    judge = _guarded(monkeypatch, guard_best=True)
+    judge._window = [1, 2, 3, 4, 5]
+    assert judge.guard_reference(_lqr_memory(BAD[:6])) == (None, False)  # not improved: no judgement
+    judge._window = [1, 2, 3, 4, 5]  # an improving run is not judged by its own latest step (THETA0, in the window)
+    assert judge.guard_reference(_lqr_memory([BAD[0]] + BAD[1:5] + [THETA0])) == (0, True)
+
+
 def test_guard_applies_only_to_a_good_first_policy_and_only_where_the_bounds_are_known(monkeypatch):
     mem = _lqr_memory([THETA0] + BAD[:5])  # the start's mean is about -12 in [-100, 0]
     m0 = float(mem.returns()[mem.arrays().policy_index == 0].mean())

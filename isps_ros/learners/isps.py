@@ -169,7 +169,11 @@ the window refills).  An option, off (``guard_confirm``, session 21): before the
 batch that might be good (its mean plus ``tr_z`` standard errors in the top quarter) is confirmed by
 more batches of the first policy, so that whether the guard applies, and its reference, rest on more
 than one batch.  With one more batch, acrobot lost 11.7 ± 9.2 at 500 trials and 4 of 80 runs ended
-below their start instead of 3.
+below their start instead of 3.  Another, off (``guard_best``, session 27): once a run has improved, judge
+the window by the best policy first run before it (the theta with the best mean among those, none of the
+window's), and re-run that one after a strike.  It stops cartpole's late GP steps from leaving a plateau
+run far below its best, and it also stops the exploration below the plateau that finds the good region:
+cartpole lost 16.0 ± 8.9 at 500 trials over seeds 0-3 (docs/results.md).
 
 The estimate carries a state-value control variate (``state_baseline``, on since session 24; ``ours``
 keeps the paper's estimate): a fitted V_t(s_t) subtracted from the per-decision estimate with the
@@ -331,6 +335,10 @@ class ISPSConfig(SearchConfig):
     guard_above: float = 0.75
     #: the longest run of re-runs of the first policy after a strike
     guard_max_wait: int = 16
+    #: once the run has improved on its first policy (where the guard does not judge by the first policy), the
+    #: guard judges the window by the best policy first run before it: tr_z standard errors below the mean of
+    #: every trial at that theta is a strike, and the re-runs after it run that theta (session 27: not adopted)
+    guard_best: bool = False
     #: before the first step, re-run the first policy until its theta holds 1 + guard_confirm batches, where
     #: the mean of its trials plus tr_z standard errors reaches the guard's quarter (guard_above), so that
     #: whether the guard applies, and the reference it judges steps by, rest on more than one batch; 0: never
@@ -522,6 +530,8 @@ class TrustRegionISPSLearner(Learner):
         self.guard_wait = 0
         self._last_step: np.ndarray | None = None
         self._window: list[int] = []
+        #: the theta the guard's re-runs run (None: the first policy's)
+        self._guard_theta: np.ndarray | None = None
 
     # ------------------------------------------------------------------ trust region
     def _calibrate(self, memory: TrialMemory) -> None:
@@ -565,6 +575,8 @@ class TrustRegionISPSLearner(Learner):
         if isinstance(wait, (int, float)) and np.isfinite(wait) and wait >= 0:
             self.guard_wait = int(wait)
         theta = self._theta_of(values)
+        if values.get("guard_fallback") == 1.0 and values.get("guard_reference") == 1.0 and self.guard_wait > 0:
+            self._guard_theta = theta  # re-runs of the best policy still to come (older bags: the first policy)
         if values.get("guard_fallback") == 0.0 and values.get("gp_replicate") != 1.0:
             self._last_step = theta  # the step the guard has still to judge (its window refills after a resume)
         if theta is None:
@@ -612,15 +624,20 @@ class TrustRegionISPSLearner(Learner):
                   "gp_region": self.region, "gp_failures": float(self._failures), "gp_harm": float(self.harm)})
         if self.last_calibration is not None:
             d["realised_last"], d["tr_z"] = self.last_calibration
-        waiting = self.guard_wait > 0 and self.guard_applies(memory)
-        if waiting or self.guard_confirms(memory):  # the guard: re-run the first policy
+        best = self._guard_theta is not None
+        waiting = self.guard_wait > 0 and (best or self.guard_applies(memory))
+        if waiting or self.guard_confirms(memory):  # the guard: re-run its reference (the first or the best policy)
             self.guard_wait -= int(waiting)
-            _, means, _ = self.theta_means(memory)
-            theta, predicted = memory.policy_thetas[0], float(means[0])
+            thetas, means, _ = self.theta_means(memory)
+            k = int(np.flatnonzero(np.all(thetas == self._guard_theta, axis=1))[0]) if best else 0
+            theta, predicted = thetas[k], float(means[k])
+            if self.guard_wait == 0:
+                self._guard_theta = None
             self._last = None  # not a step of the trust region (nor of the GP's region)
             e = est.evaluate(theta)
             d.update({"global_step": 0.0, "guard_fallback": 1.0, "guard_strikes": float(self.strikes),
-                      "guard_wait": float(self.guard_wait), "gp_replicate_next": float(self._replicate),
+                      "guard_wait": float(self.guard_wait), "guard_reference": float(best),
+                      "gp_replicate_next": float(self._replicate),
                       "predicted": predicted, "u_hat": float(e.u_hat[0]), "ess": float(e.ess[0]),
                       "tr_divergence": float("nan")})
             return Proposal(theta, self.config.trials_per_iteration, d)
@@ -893,16 +910,39 @@ class TrustRegionISPSLearner(Learner):
             return  # its trials are not in yet
         self._last_step = None
         self._window = (self._window + [int(hit[-1])])[-self.config.guard_window:]
-        if len(self._window) < self.config.guard_window or not self.guard_applies(memory):
+        if len(self._window) < self.config.guard_window:
+            return
+        ref, by_best = self.guard_reference(memory)
+        if ref is None:
             return
         R = memory.returns(self.config.gamma)
         Rw = R[np.isin(memory.arrays().policy_index, self._window)]
-        _, means, sems = self.theta_means(memory)
-        if np.mean(Rw) < means[0] - self.config.tr_z * np.hypot(np.std(Rw, ddof=1) / np.sqrt(Rw.size), sems[0]):
+        thetas, means, sems = self.theta_means(memory)
+        if np.mean(Rw) < means[ref] - self.config.tr_z * np.hypot(np.std(Rw, ddof=1) / np.sqrt(Rw.size), sems[ref]):
             self.strikes += 1
             self.guard_wait = int(min(2 ** (self.strikes - 1), self.config.guard_max_wait))
+            self._guard_theta = np.array(thetas[ref]) if by_best else None
         else:
             self.strikes = max(self.strikes - 1, 0)
+
+    def guard_reference(self, memory: TrialMemory) -> tuple[int | None, bool]:
+        """The distinct theta (a row of :meth:`theta_means`) the guard judges the window's steps by, and whether it
+        is the best policy: (0, False), the first policy, where :meth:`guard_applies`; else, with ``guard_best``
+        and once the run has :meth:`improved`, (the theta with the best mean among those first run before the
+        window's steps and none of them, True), so that a run still improving is never judged by its own latest
+        step; (None, False): the guard does not judge."""
+        if self.guard_applies(memory):
+            return 0, False
+        if not (self.config.guard and self.config.guard_best and self._window and self.improved(memory)):
+            return None, False
+        thetas, means, _ = self.theta_means(memory)
+        P = memory.policy_thetas
+        first = np.array([np.flatnonzero(np.all(P == t, axis=1))[0] for t in thetas])  # (K,) first run
+        in_window = np.array([np.any(np.all(P[self._window] == t, axis=1)) for t in thetas])
+        before = (first < min(self._window)) & ~in_window
+        if not before.any():
+            return None, False
+        return int(np.flatnonzero(before)[np.argmax(means[before])]), True
 
     def _calibrate_region(self, memory: TrialMemory) -> None:
         """Resize the global step's region: grow after a step that beat the best mean (once improved: by ``gp_grow_z``
