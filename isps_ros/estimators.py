@@ -172,7 +172,9 @@ class Estimate:
           of R_i from the mean return of its own policy's trials (with the
           n_j / (n_j - 1) correction): the per-trial noise at theta, which never
           compares R_i with the estimate, so a few agreeing lucky trials that carry
-          all the weight cannot make it small.
+          all the weight cannot make it small (with ``se_noise_prior_df`` > 0 the
+          d_i^2 of each policy are rescaled to its moderated within variance:
+          :func:`moderated_variances`).
 
         With ``se_form`` "per_decision" it is that of the per-decision estimate
         (eq. 3.2), whose step-t reward carries only the prefix weight w~_it (mean-1 per
@@ -230,6 +232,11 @@ class EstimatorConfig:
     #: policy run last where it removes at least CV_MIN_SHARE of that estimate's variance, else not at
     #: all (docs/algorithm.md, "State-value control variate"); False is the paper's estimator
     state_baseline: bool = False
+    #: the noise floor of the standard error (Estimate.se: s(theta)) moderates each policy's within variance
+    #: s_j^2 towards the median s_0^2 of the policies' within variances with this many prior degrees of
+    #: freedom, (d s_0^2 + (n_j - 1) s_j^2) / (d + n_j - 1) (Smyth 2004), so that a batch whose trials
+    #: happened to agree is not read as noise-free; 0: each policy's own
+    se_noise_prior_df: float = 0.0
 
     def __post_init__(self):
         if self.weighting not in ("wis", "is"):
@@ -246,6 +253,8 @@ class EstimatorConfig:
             raise ValueError(f"baseline_folds must be an integer >= 1, got {self.baseline_folds!r}")
         if not 0.0 < self.gamma <= 1.0:
             raise ValueError(f"gamma must be in (0, 1], got {self.gamma!r}")
+        if not self.se_noise_prior_df >= 0:
+            raise ValueError(f"se_noise_prior_df must be >= 0, got {self.se_noise_prior_df!r}")
         if self.state_baseline and self.estimate != "per_decision":
             raise ValueError("state_baseline needs estimate 'per_decision' (it weights V_t(s_t) by prefix ratios);"
                              " set state_baseline False for the trajectory estimate")
@@ -340,7 +349,8 @@ class ReturnEstimator:
         #: the returns whose noise the standard errors measure, and which rank the search's starts:
         #: R_i - beta V_0(s_i0) with the state baseline (its residuals' sum over steps telescopes to that)
         self._se_returns = self._step_rewards.sum(axis=1) if self.config.state_baseline else self._returns
-        self._within_sq = _within_policy_squared_deviations(self._se_returns, arr.policy_index)
+        self._within_sq = _within_policy_squared_deviations(self._se_returns, arr.policy_index,
+                                                            self.config.se_noise_prior_df)
         self._log_q_prefix = self.mixture.log_q_prefix
         self._log_q_prefix_tm = np.ascontiguousarray(self._log_q_prefix.T)
         self._step_rewards_tm = np.ascontiguousarray(self._step_rewards.T)
@@ -829,13 +839,37 @@ def _prefix_sum(a: np.ndarray, axis: int, out: np.ndarray | None = None) -> np.n
     return out
 
 
-def _within_policy_squared_deviations(R: np.ndarray, policy_index: np.ndarray) -> np.ndarray:
-    """d_i^2 = n_j / (n_j - 1) (R_i - R_bar_j)^2 for trial i of policy j; 0 for single-trial policies."""
+def moderated_variances(var: np.ndarray, n: np.ndarray, prior_df: float) -> np.ndarray:
+    """(d s_0^2 + (n_j - 1) s_j^2) / (d + n_j - 1) per group j (Smyth 2004's moderated variances).
+
+    ``var`` (J,) holds the groups' within variances s_j^2 (ignored where n_j <= 1), ``n`` (J,) their
+    sizes, ``prior_df`` d > 0 the prior's degrees of freedom; s_0^2 is the median of s_j^2 over the
+    groups with n_j > 1, at least one of which there must be.  A group with n_j <= 1 gets s_0^2.
+    """
+    dof = np.maximum(np.asarray(n, float) - 1.0, 0.0)
+    s0 = float(np.median(var[dof > 0]))
+    return (prior_df * s0 + dof * np.where(dof > 0, var, 0.0)) / (prior_df + dof)
+
+
+def _within_policy_squared_deviations(R: np.ndarray, policy_index: np.ndarray, prior_df: float = 0.0) -> np.ndarray:
+    """d_i^2 = n_j / (n_j - 1) (R_i - R_bar_j)^2 for trial i of policy j; 0 for single-trial policies.
+
+    Their mean over policy j's trials is its within variance s_j^2.  With ``prior_df`` d > 0 they are
+    rescaled so that it is the moderated one, (d s_0^2 + (n_j - 1) s_j^2) / (d + n_j - 1), s_0^2 the median
+    of s_j^2 over the policies with n_j > 1 (a policy whose s_j^2 is 0, a single trial included, gets the
+    moderated value on each of its trials).  Shapes: R (N,), policy_index (N,); returns (N,).
+    """
     J = int(policy_index.max()) + 1
     n = np.bincount(policy_index, minlength=J).astype(float)
     mean = np.bincount(policy_index, weights=R, minlength=J) / np.maximum(n, 1.0)
     correction = np.where(n > 1, n / np.maximum(n - 1.0, 1.0), 0.0)
-    return correction[policy_index] * (R - mean[policy_index]) ** 2
+    d2 = correction[policy_index] * (R - mean[policy_index]) ** 2
+    if not prior_df > 0 or not np.any(n > 1):
+        return d2
+    var = np.bincount(policy_index, weights=d2, minlength=J) / np.maximum(n, 1.0)  # (J,) s_j^2
+    moderated = moderated_variances(var, n, prior_df)
+    scale = np.divide(moderated, var, out=np.zeros(J), where=var > 0)
+    return np.where(var[policy_index] > 0, d2 * scale[policy_index], moderated[policy_index])
 
 
 def _frozen(a: np.ndarray) -> np.ndarray:

@@ -67,6 +67,41 @@ def test_standard_error_is_the_larger_of_the_delta_method_one_and_the_noise_floo
     assert e.se[0] == pytest.approx(max(delta, noise), rel=1e-10)
 
 
+@pytest.mark.parametrize("df0", [0.0, 4.0, 9.0])
+def test_noise_floor_with_moderated_within_variances_against_brute_force(df0):
+    """se_noise_prior_df: the noise floor's s(theta)^2 is the weighted mean of each trial's policy's moderated
+    within variance, (d s0^2 + (n_j - 1) s_j^2) / (d + n_j - 1) with s0^2 the median s_j^2, spread over the
+    policy's trials in proportion to their squared deviations; a batch whose trials agree exactly gets the
+    moderated value on every trial.  d = 0 is the plain floor."""
+    src = memory_from([(0.0, 0.0), (1.0, -0.5), (0.5, 0.5)], 12, np.random.default_rng(2))
+    idx = src.arrays().policy_index
+    R = np.where(idx == 2, -1.0, src.returns())  # the third batch's trials agree: s_2^2 = 0
+    mem = TrialMemory(testbed="bandit", n_params=2)  # one reward step: the return is the reward
+    for t, r in zip(src.trials, R):
+        mem.add(dataclasses.replace(t, rewards=np.array([r])))
+    cfg = EstimatorConfig(estimate="trajectory", baseline_depth=0, se_noise_prior_df=df0)
+    est = ReturnEstimator(POLICY, mem, cfg)
+    var = np.array([np.var(R[idx == j], ddof=1) for j in range(3)])
+    n = np.bincount(idx).astype(float)
+    mod = (df0 * np.median(var) + (n - 1) * var) / (df0 + n - 1)
+    d2 = np.zeros(R.size)
+    for j in range(3):
+        r = R[idx == j]
+        dev = r.size / (r.size - 1) * (r - r.mean()) ** 2
+        d2[idx == j] = dev * mod[j] / var[j] if var[j] > 0 else mod[j]
+    theta = np.array([0.8, 0.1])
+    log_w = est.log_weights(theta)
+    w = np.exp(log_w - log_w.max())
+    w = w / w.mean()
+    noise = np.sqrt(np.mean(w * d2) / (w.sum() ** 2 / np.sum(w**2)))
+    delta = np.sqrt(np.sum(w**2 * (R - np.mean(w * R)) ** 2)) / R.size
+    assert est.evaluate(theta).se[0] == pytest.approx(max(delta, noise), rel=1e-10)
+    if df0:
+        assert mod[2] > 0 and noise > 0
+    with pytest.raises(ValueError, match="se_noise_prior_df"):
+        EstimatorConfig(se_noise_prior_df=-1.0)
+
+
 def test_standard_error_covers_the_spread_of_the_estimate_over_seeds():
     # the spread of U_hat over independent memories is about the standard error it reports
     theta = np.array([0.5, -0.2])

@@ -204,7 +204,7 @@ from dataclasses import dataclass
 import numpy as np
 from scipy import linalg, special
 
-from isps_ros.estimators import Estimate, ReturnEstimator, log_ess
+from isps_ros.estimators import Estimate, ReturnEstimator, log_ess, moderated_variances
 from isps_ros.learners.base import Learner, Proposal
 from isps_ros.policies import Policy
 from isps_ros.surrogate import PolicyGP, search_box
@@ -852,8 +852,7 @@ class TrustRegionISPSLearner(Learner):
         var = np.where(n > 1, var, pooled)
         df0 = self.config.batch_noise_prior_df
         if df0 > 0 and np.any(n > 1):  # moderated: (df0 s0^2 + (n - 1) s^2) / (df0 + n - 1), s0^2 the median
-            dof = np.maximum(n - 1, 0)
-            var = (df0 * float(np.median(var[n > 1])) + dof * np.where(n > 1, var, 0.0)) / (df0 + dof)
+            var = moderated_variances(var, n, df0)
         keep = n > 0
         return memory.policy_thetas[keep], mean[keep], np.sqrt(var[keep] / n[keep])
 
