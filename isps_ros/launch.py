@@ -9,6 +9,7 @@ This module never imports rclpy.
 from __future__ import annotations
 
 import os
+import re
 import signal
 import subprocess
 import sys
@@ -94,4 +95,36 @@ def stop(proc: subprocess.Popen, timeout: float = 5.0) -> int | None:
     return proc.poll()
 
 
-__all__ = ["MODULES", "NODE_NAMES", "ROOT", "node_command", "param_text", "ros_env", "start", "stop"]
+def kill9(proc: subprocess.Popen, timeout: float = 10.0) -> int | None:
+    """SIGKILL a node started by :func:`start` (its process group: no clean-up runs); returns its status."""
+    try:
+        os.killpg(proc.pid, signal.SIGKILL)
+    except ProcessLookupError:
+        pass
+    return proc.wait(timeout=timeout)
+
+
+_SHM_MAP = re.compile(r"/dev/shm/(fastrtps_\S+?)( \(deleted\))?$")
+
+
+def shm_segments(pid="self") -> dict[str, list[str]]:
+    """Fast DDS shared-memory segments (``/dev/shm/fastrtps_*``) process ``pid`` has mapped (Linux).
+
+    ``{"live": [...], "deleted": [...]}``, names sorted and unique; both empty where ``/proc`` is
+    unreadable.  A *deleted* port segment (``fastrtps_port<N>``) was unlinked while this process had
+    it mapped: a process that still writes into it reaches nobody (docs/reliability.md, "Known limits").
+    """
+    live, deleted = set(), set()
+    try:
+        with open(f"/proc/{pid}/maps") as f:
+            for line in f:
+                m = _SHM_MAP.search(line.rstrip("\n"))
+                if m:
+                    (deleted if m.group(2) else live).add(m.group(1))
+    except OSError:
+        pass
+    return {"live": sorted(live), "deleted": sorted(deleted)}
+
+
+__all__ = ["MODULES", "NODE_NAMES", "ROOT", "kill9", "node_command", "param_text", "ros_env", "shm_segments", "start",
+           "stop"]

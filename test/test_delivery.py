@@ -72,15 +72,17 @@ def _sim(k, env, tmp_path, **extra):
     return Node("lqr_sim", params, env, tmp_path / f"sim{k}.log", node_name=f"sim{k}")
 
 
-def _delivery_report(k, led, sim_text, learner_logs) -> str:
+def _delivery_report(k, led, sim_text, learner_logs, shm) -> str:
     """What a post-mortem of simulator ``k``'s unacknowledged trials needs (the CI log keeps only the
     assertion): its ledger's counts, which learner heard its trials (DEBUG ``accepted trial`` lines
-    and resends acknowledged again), and the tail of its own log."""
+    and resends acknowledged again), the Fast DDS shared-memory segments it had mapped after the last
+    learner's exit (a ``deleted`` port segment: it was writing into a port nobody reads), and its log tail."""
     heard = [(t.count(f"accepted trial sim{k}/"), t.count(f"trial sim{k}/")) for t in learner_logs]
     first = led["unacknowledged"][:8]
     return (f"sim{k}: {len(led['unacknowledged'])} unacknowledged (first {first}); ledger sent {len(led['sent'])}, "
             f"resent {len(led['resent'])}, ack {len(led['ack'])}\n"
             f"per learner (accepted sim{k} trials, lines naming sim{k} trials): {heard}\n"
+            f"sim{k} shared-memory segments after the last learner's exit: {shm}\n"
             f"sim{k} log tail:\n{sim_text[-2500:]}")
 
 
@@ -116,6 +118,7 @@ def test_learner_kill_9_at_several_points_loses_and_doubles_nothing(tmp_path, en
         status = learners[-1].wait(90)
         logs.append(learners[-1].text())
         # the simulators finish their resends, then stop (SIGINT: exit lines, ledgers closed)
+        shm = [launch.shm_segments(s.proc.pid) for s in sims]
         for s in sims:
             s.stop()
         sim_out = [s.text() for s in sims]
@@ -146,7 +149,7 @@ def test_learner_kill_9_at_several_points_loses_and_doubles_nothing(tmp_path, en
         led = read_ledger(tmp_path / f"sim{k}.ledger")
         sent += led["sent"]
         resent += led["resent"]
-        assert not led["unacknowledged"], _delivery_report(k, led, sim_out[k - 1], logs)
+        assert not led["unacknowledged"], _delivery_report(k, led, sim_out[k - 1], logs, shm[k - 1])
         for line in (tmp_path / f"sim{k}.ledger").read_text().splitlines():
             if line.startswith("ack "):
                 _, tid, verdict = line.split()

@@ -19,7 +19,6 @@ import json
 import os
 import re
 import shutil
-import signal
 import subprocess
 import sys
 import threading
@@ -63,11 +62,7 @@ class Node:
         return self.log.read_text(errors="replace")
 
     def kill9(self):
-        try:
-            os.killpg(self.proc.pid, signal.SIGKILL)
-        except ProcessLookupError:
-            pass
-        self.proc.wait(timeout=10)
+        launch.kill9(self.proc)
 
     def wait(self, timeout) -> int:
         try:
