@@ -286,6 +286,57 @@ class Outbox:
             self._ledger = None
 
 
+class SilenceWatch:
+    """Notices that the learner acknowledges other senders' trials but none of this simulator's.
+
+    A live learner answers a trial within milliseconds, and resends come at least every
+    ``Outbox.MAX_BACKOFF x ack_timeout``; so when verdicts about *other* senders' trials keep
+    arriving for ``window`` seconds while this simulator's trials stay unanswered, its trials are
+    not reaching the learner although the learner's messages reach it (docs/reliability.md, "Known
+    limits": a restarted learner that never hears one simulator).  The simulator then logs one
+    warning; a verdict about one of its own trials resets the watch.
+
+    Parameters
+    ----------
+    window : float
+        Seconds of verdicts for others only (with trials of ours pending) before :meth:`foreign`
+        returns True (> 0).
+    clock : callable
+        Monotonic seconds (injected for tests).
+    """
+
+    def __init__(self, window: float, clock=time.monotonic):
+        if not window > 0:
+            raise ValueError(f"window must be > 0 seconds, got {window!r}")
+        self.window = float(window)
+        self.clock = clock
+        self._since: float | None = None
+        self._warned = False
+
+    def own(self) -> None:
+        """A verdict about one of this simulator's trials arrived: the learner hears it."""
+        self._since = None
+        self._warned = False
+
+    def foreign(self, pending: int) -> float | None:
+        """A verdict about another sender's trial arrived while ``pending`` trials of ours wait.
+
+        Returns the seconds the learner has answered only others, once, when that reaches
+        ``window`` (the moment to warn); otherwise None.
+        """
+        now = self.clock()
+        if pending <= 0:
+            self._since = None
+            return None
+        if self._since is None:
+            self._since = now
+            return None
+        if not self._warned and now - self._since >= self.window:
+            self._warned = True
+            return now - self._since
+        return None
+
+
 def read_ledger(path) -> dict[str, list[str]]:
     """A simulator's ledger file as ``{"sent": [...], "resent": [...], "ack": [...], ...}`` (trial ids)."""
     out: dict[str, list[str]] = {"sent": [], "resent": [], "ack": [], "unacknowledged": []}
@@ -297,4 +348,4 @@ def read_ledger(path) -> dict[str, list[str]]:
     return out
 
 
-__all__ = ["EpisodeSource", "Outbox", "read_ledger"]
+__all__ = ["EpisodeSource", "Outbox", "SilenceWatch", "read_ledger"]

@@ -37,6 +37,12 @@ exit (``sent <n> trials`` and ``outbox: <a> acknowledged, <r> refused, <u> unack
 writes one line per event, whatever the log level).  One SIGINT or SIGTERM stops the node
 (:mod:`isps_ros.node_glue`).
 
+When the learner acknowledges other senders' trials but none of this simulator's for
+``SILENCE_WINDOW`` x ``ack_timeout`` seconds while some wait, one WARN says that the learner does
+not receive this simulator's trials, with the trial subscriptions matched and the Fast DDS port
+segments this process maps that were unlinked (:class:`isps_ros.episodes.SilenceWatch`;
+docs/reliability.md, "Known limits").
+
 Episodes run on a worker thread, so the subscription keeps receiving policy
 updates while an episode runs; the decision logic (which policy, how many
 episodes, trial ids, random numbers) is :class:`isps_ros.episodes.EpisodeSource`.
@@ -51,8 +57,11 @@ from rcl_interfaces.msg import ParameterDescriptor, SetParametersResult
 from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
 from rclpy.node import Node
 
-from isps_ros import node_glue, wire
-from isps_ros.episodes import EpisodeSource, Outbox
+from isps_ros import launch, node_glue, wire
+from isps_ros.episodes import EpisodeSource, Outbox, SilenceWatch
+
+#: seconds (in units of ack_timeout) of verdicts for other senders only before the "not heard" warning
+SILENCE_WINDOW = 20
 
 
 class StartupError(Exception):
@@ -110,6 +119,7 @@ class SimulatorNode(Node):
         self.outbox = Outbox(self.get_parameter("outbox_size").value,
                              float(self.get_parameter("ack_timeout").value),
                              self.get_parameter("ledger").value or None)
+        self._silence = SilenceWatch(SILENCE_WINDOW * self.outbox.ack_timeout)
         #: trials published so far (first sends)
         self.published = 0
         self._matched = False
@@ -200,10 +210,25 @@ class SimulatorNode(Node):
             self.get_logger().warning(f"ignored ack message: {err}")
             return
         mine = []
+        silent_for = None
+        own = self.source.name + "/"
         with self._lock:
             for tid, verdict, digest in verdicts:
                 if self.outbox.ack(tid, verdict, digest):
                     mine.append((tid, verdict))
+                if tid.startswith(own):
+                    self._silence.own()
+                else:
+                    silent_for = self._silence.foreign(len(self.outbox)) or silent_for
+            pending = len(self.outbox)
+        if silent_for is not None:
+            unlinked = [n for n in launch.shm_segments()["deleted"] if n.startswith("fastrtps_port")]
+            self.get_logger().warning(
+                f"{pending} trials unacknowledged although the learner has acknowledged only other senders' "
+                f"trials for {silent_for:.0f} s: it does not receive this simulator's trials "
+                f"({self._pub.get_subscription_count()} trial subscriptions matched; Fast DDS port segments "
+                f"mapped here but unlinked: {unlinked or 'none'}). They stay in the outbox and are resent; "
+                "see docs/reliability.md, 'Known limits'")
         for tid, verdict in mine:
             if not wire.ack_verdict_ok(verdict):
                 self.get_logger().warning(f"the learner refused trial {tid} ({verdict}); not sending it again")

@@ -21,7 +21,7 @@ import pytest
 
 from isps_ros import bag as bagmod
 from isps_ros import launch, wire
-from isps_ros.episodes import Outbox, read_ledger
+from isps_ros.episodes import Outbox, SilenceWatch, read_ledger
 from test_reliability import Node, Probe, _set_label, n_bag_trials, recorded_trial_ids, same_trial, wait_for
 
 pytestmark = pytest.mark.ros
@@ -64,6 +64,31 @@ def test_outbox_keeps_until_acknowledged_and_is_bounded():
     assert not ob.ack("s/p0/1", wire.ACK_ACCEPTED)
     with pytest.raises(ValueError):
         Outbox(capacity=0)
+
+
+def test_silence_watch_warns_once_when_only_others_are_acknowledged():
+    """Pure: verdicts for other senders only, with trials of ours pending, for `window` seconds -> one warning
+    (the seconds); none without pending trials; a verdict about one of ours resets it."""
+    now = [0.0]
+    w = SilenceWatch(5.0, clock=lambda: now[0])
+    assert w.foreign(3) is None  # the window starts
+    now[0] = 4.9
+    assert w.foreign(3) is None
+    now[0] = 5.0
+    assert w.foreign(3) == pytest.approx(5.0)
+    now[0] = 9.0
+    assert w.foreign(3) is None  # once
+    w.own()  # heard again
+    now[0] = 10.0
+    assert w.foreign(2) is None
+    now[0] = 30.0
+    assert w.foreign(0) is None  # nothing pending: no window
+    now[0] = 31.0
+    assert w.foreign(1) is None
+    now[0] = 36.5
+    assert w.foreign(1) == pytest.approx(5.5)
+    with pytest.raises(ValueError):
+        SilenceWatch(0)
 
 
 def _sim(k, env, tmp_path, **extra):
@@ -329,8 +354,9 @@ def test_hostile_flood_during_a_run(tmp_path, env):
 
 def test_full_outbox_stops_new_episodes_until_acknowledged(tmp_path, env):
     """A simulator with outbox_size 3 facing a 'learner' (this test's probe) that does not answer: it
-    sends 3 trials, starts no fourth episode, resends the 3; a verdict with a wrong digest changes
-    nothing; verdicts with the right digests make room and it goes on."""
+    sends 3 trials, starts no fourth episode, resends the 3; when the 'learner' acknowledges only another
+    sender's trials it warns once that it is not heard; a verdict with a wrong digest changes nothing;
+    verdicts with the right digests make room and it goes on."""
     from diagnostic_msgs.msg import DiagnosticArray
     from std_msgs.msg import Float64MultiArray
 
@@ -352,6 +378,16 @@ def test_full_outbox_stops_new_episodes_until_acknowledged(tmp_path, env):
         wait_for(lambda: len(ids()) >= 6, 10, "resends of the 3 pending trials")
         assert sorted(set(ids())) == [f"sim1/p0000/{k}" for k in range(3)]  # no fourth episode
         first = {wire.decode_trial(r).trial_id: r for r in list(got)}
+        # the 'learner' answers another sender's trials only: after SILENCE_WINDOW x ack_timeout (8 s) of that,
+        # one warning says this simulator is not heard (the known limit of docs/reliability.md)
+
+        def answer_others():
+            apub.publish(wire.encode_ack([("other/p0000/0", wire.ACK_ACCEPTED, "0" * 16)], "lqr"))
+            time.sleep(0.25)
+            return "trials unacknowledged although the learner has acknowledged only other senders'" in sim.text()
+        wait_for(answer_others, 30, "the not-heard warning")
+        assert sim.text().count("acknowledged only other senders'") == 1
+        assert "Fast DDS port segments mapped here but unlinked: none" in sim.text()
         apub.publish(wire.encode_ack([("sim1/p0000/0", wire.ACK_ACCEPTED, "0" * 16)], "lqr"))  # wrong digest
         time.sleep(1.0)
         assert sorted(set(ids())) == [f"sim1/p0000/{k}" for k in range(3)]
