@@ -20,6 +20,10 @@ The learner's worst moments for that, forced: ``--kill-mode gdb`` kills it (gdb 
 (``dds.shm.<7400 + 250 d + 11 + 2 i>``, where the trials arrive) is inside a message, i.e. not
 waiting on its port; ``--freeze-sims`` SIGSTOPs the simulators from the kill until the restarted
 learner has mapped its port segments, so no simulator can see the dead port before it is replaced.
+Careful with ``--freeze-sims``: in one run a process stopped or killed while creating a port segment left
+``/dev/shm/fastrtps_port7002`` created but never initialised, and every new Fast DDS participant on the host
+(any domain) that picked that port then hung in node creation until SIGKILLed and the segment removed
+(check ``xxd -l 4 /dev/shm/fastrtps_port*``: an initialised segment starts ``0200 0000``).
 
 ``--transport`` sets ``FASTDDS_BUILTIN_TRANSPORTS`` in every node's environment (``unset``: leave it).
 With ``ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST`` (the default here, from ``launch.ros_env``)
