@@ -293,7 +293,7 @@ class SilenceWatch:
     ``Outbox.MAX_BACKOFF x ack_timeout``; so when verdicts about *other* senders' trials keep
     arriving for ``window`` seconds while this simulator's trials stay unanswered, its trials are
     not reaching the learner although the learner's messages reach it (docs/reliability.md, "Known
-    limits": a restarted learner that never hears one simulator).  The simulator then logs one
+    limits": a restarted learner that never hears a simulator).  The simulator then logs one
     warning; a verdict about one of its own trials resets the watch.
 
     Parameters

@@ -136,7 +136,12 @@ def test_learner_kill_9_at_several_points_loses_and_doubles_nothing(tmp_path, en
             bags.append(b)
             if i < len(kill_after):
                 n0 = len(bagmod.read_bag(bags[-2]).trials) if i else 0  # copied from the replay bag
-                wait_for(lambda: n_bag_trials(b) >= n0 + kill_after[i], 60, f"learner {i} recording trials")
+                try:
+                    wait_for(lambda: n_bag_trials(b) >= n0 + kill_after[i], 60, f"learner {i} recording trials")
+                except AssertionError as exc:  # a learner that hears no simulator: what the post-mortem needs
+                    shm = [launch.shm_segments(s.proc.pid) for s in sims]
+                    raise AssertionError(f"{exc}; simulators' shared-memory segments: {shm}\n"
+                                         f"learner {i} log tail:\n{node.text()[-1500:]}") from None
                 assert node.proc.poll() is None, node.text()[-2000:]
                 node.kill9()
                 logs.append(node.text())
