@@ -193,12 +193,17 @@ class Estimate:
 
         Both forms coincide when every prefix weight of a trial equals its trajectory
         weight (e.g. at the only policy in memory).
+    coverage : ndarray, shape (K,) or None
+        The mean raw trajectory weight (1/N) sum_i w_i(theta), w_i the ratio to the mixture
+        of past policies (eq. 5.1), computed in log space (logsumexp): expectation 1, below 1
+        where trajectories theta would produce are missing from the memory.
     """
 
     u_hat: np.ndarray
     ess: np.ndarray
     u_hat_plain: np.ndarray
     se: np.ndarray | None = None
+    coverage: np.ndarray | None = None
 
 
 @dataclass
@@ -237,6 +242,12 @@ class EstimatorConfig:
     #: freedom, (d s_0^2 + (n_j - 1) s_j^2) / (d + n_j - 1) (Smyth 2004), so that a batch whose trials
     #: happened to agree is not read as noise-free; 0: each policy's own
     se_noise_prior_df: float = 0.0
+    #: with clip_to_hull, weighted per-decision IS: also clip the whole U_hat, the state baseline's term
+    #: included, to [sum_t min_i r_it, sum_t max_i r_it] of the recorded step rewards, the range the
+    #: per-decision weighted mean of the rewards themselves lies in (without the state baseline the
+    #: per-step clip already keeps U_hat there; with it, U_hat can leave the return's range: acrobot
+    #: proposals predicted up to +296 for returns <= 0)
+    clip_sum_to_hull: bool = False
 
     def __post_init__(self):
         if self.weighting not in ("wis", "is"):
@@ -310,6 +321,8 @@ class ReturnEstimator:
         # per-decision: sum rewards into their prefix step (rewards past T fold into step T-1)
         self._step_rewards = np.zeros((N, T))
         np.add.at(self._step_rewards, (slice(None), step_of_reward), rewards)
+        #: the range of the per-decision weighted mean of the step rewards (clip_sum_to_hull)
+        self._u_range = (float(self._step_rewards.min(axis=0).sum()), float(self._step_rewards.max(axis=0).sum()))
         #: the theta-independent term of U_hat: beta mean_i V_0(s_i0) with the state baseline, else 0
         self._u_offset = 0.0
         #: the polynomial degree of the state baseline fitted (0: off, or too few trials for one)
@@ -410,7 +423,8 @@ class ReturnEstimator:
         log_w = self.mixture.log_p_policies - self._log_q_prefix[:, -1]
         w = normalized_weights(log_w, axis=-1)
         u = np.mean(w * self._se_returns, axis=-1) + self._u_offset
-        return Estimate(u, np.exp(log_ess(log_w)), u, self._standard_error(w))
+        cov = np.exp(logsumexp(log_w, axis=-1) - np.log(log_w.shape[-1]))
+        return Estimate(u, np.exp(log_ess(log_w)), u, self._standard_error(w), cov)
 
     def ess(self, theta: np.ndarray) -> np.ndarray:
         """ESS(theta) = N / (1 + Var(w~)) (Section 5), shape (K,) or scalar."""
@@ -474,7 +488,8 @@ class ReturnEstimator:
         self.evaluations += batch.shape[0]
         if batch.shape[0] > self.chunk:
             parts = [self._evaluate(batch[i : i + self.chunk], baseline) for i in range(0, batch.shape[0], self.chunk)]
-            return Estimate(*(np.concatenate([getattr(p, f) for p in parts]) for f in ("u_hat", "ess", "u_hat_plain", "se")))
+            return Estimate(*(np.concatenate([getattr(p, f) for p in parts])
+                              for f in ("u_hat", "ess", "u_hat_plain", "se", "coverage")))
         return self._evaluate(batch, baseline)
 
     def _evaluate(self, batch: np.ndarray, baseline: bool) -> Estimate:
@@ -488,24 +503,25 @@ class ReturnEstimator:
         else:
             se = self._standard_error(w_traj)
         N = log_w.shape[1]
+        cov = np.exp(logsumexp(log_w, axis=-1) - np.log(N))
         if cfg.estimate == "trajectory":
             w = _weights(log_w, cfg.weighting)  # (K, N)
             h = np.broadcast_to(self._returns, w.shape)
             plain = np.mean(w * h, axis=1)
             if cfg.baseline_depth == 0 or not baseline:
-                return Estimate(plain, ess, plain, se)
+                return Estimate(plain, ess, plain, se, cov)
             g = np.stack([self._trajectory_scores(th) for th in batch])  # (K, N, n)
             u = baselined_mean(w, g, h[..., None], cfg.baseline_depth, cfg.ridge, cfg.baseline_folds,
                                shrinkage=cfg.baseline_shrinkage, centre=self._wis)[..., 0]
             if self._clip:
                 u = np.clip(u, self._returns.min(), self._returns.max())
-            return Estimate(u, ess, plain, se)
+            return Estimate(u, ess, plain, se, cov)
         # per-decision: one weighted mean per step (axis N), summed over steps
         w = _weights(log_w_prefix, cfg.weighting)  # (K, T, N)
         h = np.broadcast_to(self._step_rewards_tm, w.shape)  # (K, T, N)
-        plain = np.mean(w * h, axis=2).sum(axis=1) + self._u_offset
+        plain = self._clip_sum(np.mean(w * h, axis=2).sum(axis=1) + self._u_offset)
         if cfg.baseline_depth == 0 or not baseline:
-            return Estimate(plain, ess, plain, se)
+            return Estimate(plain, ess, plain, se, cov)
         K, T = w.shape[:2]
         g = self._score_buffer(K, T, N)
         for k, th in enumerate(batch):
@@ -524,7 +540,13 @@ class ReturnEstimator:
         ).reshape(K, T)
         if self._clip:
             u = np.clip(u, self._step_min, self._step_max)
-        return Estimate(u.sum(axis=1) + self._u_offset, ess, plain, se)
+        return Estimate(self._clip_sum(u.sum(axis=1) + self._u_offset), ess, plain, se, cov)
+
+    def _clip_sum(self, u: np.ndarray) -> np.ndarray:
+        """U_hat (K,) clipped to the range of the step rewards' per-decision mean (``clip_sum_to_hull``), else u."""
+        if self._clip and self.config.clip_sum_to_hull:
+            return np.clip(u, *self._u_range)
+        return u
 
     def _standard_error(self, w: np.ndarray) -> np.ndarray:
         """:attr:`Estimate.se` for mean-1 trajectory weights w~ of shape (K, N); shape (K,)."""

@@ -25,6 +25,12 @@ _SQRT5 = np.sqrt(5.0)
 _SQRT2PI = np.sqrt(2 * np.pi)
 
 
+def _gaussian_ei(imp: np.ndarray, s: np.ndarray) -> np.ndarray:
+    """E[(f - c)^+] for f ~ N(m, s^2) from imp = m - c and s (any units, shapes broadcast)."""
+    zz = imp / s  # Phi and phi as scipy.stats.norm computes them, without its per-call overhead
+    return imp * special.ndtr(zz) + s * (np.exp(-zz ** 2 / 2.0) / _SQRT2PI)
+
+
 def search_box(box_scale: float, testbed: str | None, theta0: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """The (low, high) corners of a global search box, each of shape (n,).
 
@@ -99,11 +105,13 @@ class PolicyGP:
         return (np.atleast_2d(theta) - self.low) / (self.high - self.low)
 
     def fit(self, thetas: np.ndarray, means: np.ndarray, sems: np.ndarray, rng: np.random.Generator,
-            plugin: bool = False) -> "PolicyGP":
+            plugin: bool = False, upper: float | None = None) -> "PolicyGP":
         """Fit to policies ``thetas`` (J, n) with mean returns (J,) and their standard errors (J,).
 
         The expected improvement is over the best observed mean, or with ``plugin`` over the best
         posterior mean at the observed policies (plug-in EI for noisy observations; Picheny et al. 2013).
+        With ``upper``, a known upper bound on the return, it is the expected improvement of
+        min(f, upper): EI(best) - EI(upper), so no theta is expected to improve beyond the bound.
         """
         X = self._unit(thetas)
         y = np.asarray(means, dtype=float)
@@ -136,6 +144,7 @@ class PolicyGP:
         self._chol = linalg.cho_factor(K, lower=True)[0]  # the checked wrapper: raises where K is not finite
         self._alpha = _cho_solve_lower(self._chol, z)
         self.best = float(np.max(self.signal * matern52(X, X, self.lengths) @ self._alpha if plugin else z))
+        self.upper = None if upper is None else (float(upper) - self.mu) / self.sd
         return self
 
     def predict(self, theta: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -156,9 +165,10 @@ class PolicyGP:
     def _ei(self, m: np.ndarray, s: np.ndarray, xi: float) -> np.ndarray:
         """Expected improvement from the posterior mean ``m`` and standard deviation ``s`` (return units)."""
         m, s = (m - self.mu) / self.sd, s / self.sd
-        imp = m - self.best - xi
-        zz = imp / s  # Phi and phi as scipy.stats.norm computes them, without its per-call overhead
-        return imp * special.ndtr(zz) + s * (np.exp(-zz ** 2 / 2.0) / _SQRT2PI)
+        ei = _gaussian_ei(m - self.best - xi, s)
+        if self.upper is not None:  # E[(min(f, upper) - best)^+] = E[(f - best)^+] - E[(f - upper)^+]
+            ei = np.maximum(ei - _gaussian_ei(m - self.upper, s), 0.0)
+        return ei
 
     def maximise_ei(self, rng: np.random.Generator, n_random: int = 2000, n_polish: int = 3, xi: float = 0.01,
                     box: tuple[np.ndarray, np.ndarray] | None = None,

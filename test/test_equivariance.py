@@ -29,7 +29,8 @@ REGISTERED = sorted(
 )
 EXTRA = [dict(estimate=e, baseline_depth=d, baseline_folds=f)
          for e in ("trajectory", "per_decision") for d in (0, 1, 2, 3) for f in (1, 3)]
-EXTRA += [dict(estimate="per_decision", baseline_depth=d, baseline_folds=1, state_baseline=True) for d in (0, 1, 2)]
+EXTRA += [dict(estimate="per_decision", baseline_depth=d, baseline_folds=1, state_baseline=True, clip_sum_to_hull=c)
+          for d in (0, 1, 2) for c in (False, True)]
 
 
 def _memory(testbed, shift=0.0, scale=1.0):
@@ -49,7 +50,8 @@ def _thetas(testbed, mem):
 def _configs():
     out = [(f"registered{i}", dict(c)) for i, c in enumerate(REGISTERED)]
     out += [(f"{c['estimate']}-d{c['baseline_depth']}-f{c['baseline_folds']}"
-             + ("-sb" if c.get("state_baseline") else ""), c) for c in EXTRA]
+             + ("-sb" if c.get("state_baseline") else "") + ("-cs" if c.get("clip_sum_to_hull") else ""), c)
+            for c in EXTRA]
     return out
 
 

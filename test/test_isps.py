@@ -499,9 +499,9 @@ def test_global_step_fits_plugin_ei_as_asked(monkeypatch, gp_plugin, plugin, exp
     learner = TrustRegionISPSLearner(TB.policy, make_config("isps", gp_plugin=gp_plugin), np.random.default_rng(0))
     seen, real_fit = [], PolicyGP.fit
 
-    def spy(gp, *a, plugin=False):
+    def spy(gp, *a, plugin=False, **kw):
         seen.append(plugin)
-        return real_fit(gp, *a, plugin=plugin)
+        return real_fit(gp, *a, plugin=plugin, **kw)
 
     monkeypatch.setattr(PolicyGP, "fit", spy)
     theta, predicted, ei, _ = learner._global_step(mem, region=1.0, plugin=plugin)
@@ -626,20 +626,24 @@ def test_an_exhausted_region_re_runs_its_incumbent_once(monkeypatch):
     assert not fresh._replicate
 
 
-@pytest.mark.parametrize("improved", [False, True])
-def test_an_exhausted_region_restarts_only_in_a_run_still_at_its_start(monkeypatch, improved):
-    # TuRBO's restart (gp_restart_unimproved): where the smallest region would replicate
+@pytest.mark.parametrize("improved, poor_option, poor", [(False, False, False), (True, False, True),
+                                                           (True, True, True), (True, True, False)])
+def test_an_exhausted_region_restarts_only_in_a_run_still_at_its_start(monkeypatch, improved, poor_option, poor):
+    # TuRBO's restart (gp_restart_unimproved): where the smallest region would replicate; with gp_restart_poor
+    # also in a run that has improved but whose best is still low in the return's range (escape_allowed)
     theta = lqr_theta(-0.5, 0.3)
     mem = _lqr_memory([THETA0, theta])
-    cfg = make_config("isps", gp_region=0.025, gp_region_min=0.025, gp_restart_unimproved=True)
+    cfg = make_config("isps", gp_region=0.025, gp_region_min=0.025, gp_restart_unimproved=True,
+                      gp_restart_poor=poor_option)
     learner = TrustRegionISPSLearner(TB.policy, cfg, np.random.default_rng(0))
     monkeypatch.setattr(learner, "improved", lambda m: improved)
+    monkeypatch.setattr(learner, "escape_allowed", lambda m: poor)
     _, means, _ = learner.policy_means(mem)
     learner._failures = 1
     learner._last_global = (np.array(theta, float), float(means.max()) + 1.0, 0.0)  # a second failure
     learner._calibrate_region(mem)
     assert learner._failures == 0
-    if improved:  # a run that has improved replicates its incumbent, as without the option
+    if improved and not (poor_option and poor):  # replicates its incumbent, as without the option
         assert learner.region == pytest.approx(0.025) and learner._replicate
     else:
         assert learner.region == pytest.approx(cfg.gp_region_max) and not learner._replicate
@@ -970,6 +974,40 @@ def test_safe_ei_maximum_keeps_the_posterior_lower_bound_above_the_floor():
     assert gp.maximise_ei(np.random.default_rng(2), safe=(1.0, 2.0)) is None  # nothing is that good: no step
 
 
+def test_ei_with_an_upper_bound_is_that_of_the_clipped_return_by_monte_carlo():
+    # gp_clip_to_bound: with a known bound U on the return, EI is E[(min(f, U) - best)^+], f the GP's posterior
+    rng = np.random.default_rng(4)
+    low, high = np.array([-2.0, -2.0]), np.array([2.0, 2.0])
+    X = rng.uniform(low, high, size=(12, 2))
+    y = -np.sum(X ** 2, axis=1)
+    free = PolicyGP(low, high).fit(X, y, np.full(12, 0.1), np.random.default_rng(5))
+    upper = float(y.max()) + 0.5
+    gp = PolicyGP(low, high).fit(X, y, np.full(12, 0.1), np.random.default_rng(5), upper=upper)
+    x = rng.uniform(low, high, size=(6, 2))
+    m, s = gp.predict(x)
+    best = gp.mu + gp.sd * gp.best
+    f = m[:, None] + s[:, None] * np.random.default_rng(6).standard_normal((6, 400_000))
+    mc = np.mean(np.maximum(np.minimum(f, upper) - best, 0.0), axis=1) / gp.sd  # standardised, as _ei
+    np.testing.assert_allclose(gp.expected_improvement(x, xi=0.0), mc, rtol=0.02, atol=1e-4)
+    assert np.all(gp.expected_improvement(x) <= free.expected_improvement(x) + 1e-15)
+    assert np.all(gp.expected_improvement(x, xi=0.0) <= (upper - best) / gp.sd + 1e-12)  # never beyond the bound
+
+
+@pytest.mark.parametrize("clip", [False, True])
+def test_gp_clip_to_bound_caps_the_global_steps_prediction_at_the_return_bound(monkeypatch, clip):
+    mem = _lqr_memory([THETA0, lqr_theta(-0.5, 0.3), lqr_theta(-0.3, 0.4)])
+    monkeypatch.setattr(isps_module, "return_upper_bound", lambda name: -30.0)  # below what the GP predicts near the best
+    learner = TrustRegionISPSLearner(TB.policy, make_config("isps", gp_clip_to_bound=clip, gp_safe_fraction=0),
+                                     np.random.default_rng(0))
+    theta, predicted, ei, _ = learner._global_step(mem, region=1.0)
+    gp = learner.fit_gp(mem)[0]
+    assert (gp.upper is not None) == clip
+    raw = float(gp.predict(theta)[0][0])
+    assert predicted == (min(raw, -30.0) if clip else raw)
+    if clip:
+        assert predicted == -30.0 and raw > -30.0
+
+
 def test_gp_fast_paths_give_the_scipy_wrappers_numbers_bit_for_bit():
     # the likelihood loop builds K from differences computed once, calls LAPACK directly, and EI skips
     # scipy.stats' overhead: the same numbers to the bit, or every isps run would change (bench/bench_gp.py)
@@ -1147,6 +1185,29 @@ def test_covered_bound_is_u_hat_where_the_memory_covers_the_policy_and_counts_th
     L = mem.arrays().rewards.shape[1]
     assert u_cov[1] == pytest.approx(c * u_hat[1] + (1.0 - c) * (-2.0 * L), rel=1e-9)
     assert u_cov[1] < u_hat[1]
+
+
+@pytest.mark.parametrize("on", [False, True])
+def test_objective_coverage_bounds_u_cov_and_predicts_it(on):
+    # the local search's objective is U_cov - lcb_lambda se (covered_bound's U_cov), and the proposal predicts U_cov
+    theta0 = np.array([1.0, 2.0, 25.0, 4.0, 2.0])
+    mem = _cartpole_memory([theta0, theta0 + np.array([0.2, 0.2, 1.0, 0.2, -0.3])])
+    cfg = make_config("isps", objective_coverage=on, explore_below=-1e9)
+    learner = TrustRegionISPSLearner(make("cartpole").policy, cfg, np.random.default_rng(0))
+    learner._prepare_search(mem)
+    assert (learner.search.worst is not None) == on
+    far = theta0 + np.array([0.5, 0.5, 3.0, 0.5, -0.5])
+    est = learner.search.estimator(mem)
+    e = est.evaluate(np.vstack([theta0, far]))
+    u_cov, se, coverage, u_hat = learner.covered_bound(mem, np.vstack([theta0, far]))
+    np.testing.assert_allclose(e.coverage, coverage, rtol=1e-12)
+    want = (u_cov if on else u_hat) - learner.config.lcb_lambda * se
+    np.testing.assert_allclose(learner.search.objective(e), want, rtol=1e-9)
+    p = learner.propose(mem)  # (explore_below -1e9: the local step)
+    assert p.diagnostics["global_step"] == 0.0
+    u_cov_p, _, _, u_hat_p = learner.covered_bound(mem, p.theta[None])
+    assert p.diagnostics["predicted"] == pytest.approx((u_cov_p if on else u_hat_p)[0], rel=1e-9)
+    assert learner._last[1] == p.diagnostics["predicted"]  # the trust region is calibrated on the same value
 
 
 def test_recommend_coverage_changes_nothing_where_no_reward_bound_is_known():

@@ -225,3 +225,27 @@ def test_state_values_are_weighted_least_squares_refitted_without_each_trial(deg
             np.testing.assert_allclose(V[i, t], want, rtol=1e-9, atol=1e-9)
     np.testing.assert_array_equal(V[~mask], G[~mask])
     assert V[0, 3] == G[0, 3]
+
+
+@pytest.mark.parametrize("clip", [False, True])
+def test_clip_sum_to_hull_keeps_the_baselined_estimate_in_the_step_rewards_range(clip):
+    # with the state baseline U_hat = beta mean V_0 + sum_t WIS_t(residual_t) can leave the range
+    # [sum_t min_i r_it, sum_t max_i r_it] that the per-decision weighted mean of the rewards lies in
+    rng = np.random.default_rng(6)
+    mem = _memory([lqr_theta(-0.39, 0.02)], 100, rng)
+    est = ReturnEstimator(TB.policy, mem, EstimatorConfig(state_baseline=True, clip_sum_to_hull=clip))
+    steps = mem.arrays().rewards  # LQR: one reward per action step, gamma 1
+    lo, hi = steps.min(axis=0).sum(), steps.max(axis=0).sum()
+    np.testing.assert_allclose(est._u_range, (lo, hi))
+    thetas = np.array([lqr_theta(k, s) for k in (-0.5, -0.39, -0.3) for s in (0.01, 0.02, 0.04)])
+    inside = est.evaluate(thetas)
+    assert np.all((inside.u_hat > lo) & (inside.u_hat < hi))  # here the clip changes nothing
+    for push in (+1.0, -1.0):  # an offset that takes the estimate out of the range on either side
+        est._u_offset += push * (hi - lo)
+        e = est.evaluate(thetas)
+        est._u_offset -= push * (hi - lo)
+        for u in (e.u_hat, e.u_hat_plain):
+            if clip:
+                np.testing.assert_array_equal(u, np.full(len(thetas), hi if push > 0 else lo))
+            else:
+                assert np.all(u > hi) if push > 0 else np.all(u < lo)

@@ -175,6 +175,13 @@ window's), and re-run that one after a strike.  It stops cartpole's late GP step
 run far below its best, and it also stops the exploration below the plateau that finds the good region:
 cartpole lost 16.0 ± 8.9 at 500 trials over seeds 0-3 (docs/results.md).
 
+Four more options, off (session 28, docs/results.md): ``gp_restart_poor`` (TuRBO's restart also for an
+improved run whose best is still low in the return's range), ``clip_sum_to_hull`` (the whole estimate, the
+control variate's term included, clipped to the step rewards' range), ``gp_clip_to_bound`` (the GP step's
+expected improvement that of min(f, U_max), its prediction capped at U_max) and ``objective_coverage`` (the
+local search bounds U_cov, :meth:`TrustRegionISPSLearner.covered_bound`, instead of U_hat).  The last brings
+acrobot's optimism within a batch's standard error and costs cartpole, whose good steps also leave the data.
+
 The estimate carries a state-value control variate (``state_baseline``, on since session 24; ``ours``
 keeps the paper's estimate): a fitted V_t(s_t) subtracted from the per-decision estimate with the
 regression coefficient at the policy run last, where that removes at least half of the estimate's
@@ -288,6 +295,9 @@ class ISPSConfig(SearchConfig):
     #: a run that has not improved on its first policy re-opens the region to gp_region_max once the smallest
     #: region has failed twice more (where it would otherwise replicate: TuRBO's restart)
     gp_restart_unimproved: bool = True
+    #: ... and so does a run that has improved but whose best is still poor (escape_allowed: the best past mean in the
+    #: bottom gp_escape_below of the return's range), where it would otherwise replicate (session 28)
+    gp_restart_poor: bool = False
     #: the global step searches only the safe set, where the GP's lower bound mean - tr_z sd is at least
     #: the GP's mean at the first policy (gp_safe_reference) minus this fraction of its distance to the return's
     #: upper bound (SafeOpt; 0: no safe set, nor where no bound is known)
@@ -318,6 +328,10 @@ class ISPSConfig(SearchConfig):
     #: the escape's expected improvement (gp_escape) is plug-in EI, over the GP's best posterior mean at the past
     #: policies: where the GP reads the best batch as a lucky one, EI over that batch vanishes across the box
     gp_escape_plugin: bool = False
+    #: where the testbed declares an upper bound on the return (return_upper_bound), the GP step's expected
+    #: improvement is that of min(f, bound) and its predicted return is capped at the bound: a GP mean above a
+    #: return no policy can have is extrapolation (session 28)
+    gp_clip_to_bound: bool = False
     #: the standard error of each past policy's mean (policy_means: "improved", the GP's noise, the region's
     #: beats and harm) shrinks the within variance of the policy's trials towards the median of the policies'
     #: within variances with this many prior degrees of freedom (moderated variances, Smyth 2004), so that a
@@ -350,6 +364,11 @@ class ISPSConfig(SearchConfig):
     #: cover at the worst return (see TrustRegionISPSLearner.covered_bound; no effect where the testbed
     #: declares no step_reward_lower_bound)
     recommend_coverage: bool = False
+    #: the local search maximises U_cov - lcb_lambda * se instead of U_hat - lcb_lambda * se (U_cov: see
+    #: TrustRegionISPSLearner.covered_bound), and its prediction is U_cov: a step away from the data pays for
+    #: the trajectories the memory does not cover at the worst return (no effect where the testbed declares
+    #: no step_reward_lower_bound; session 28)
+    objective_coverage: bool = False
 
     #: step direction in the trust region: "natural" (F^-1 g, F the trajectory Fisher information at the
     #: ascent's start; first trial step on the KL boundary) or "gradient" (steepest ascent in parameter units)
@@ -431,6 +450,9 @@ class PessimisticSearch(ESSSearch):
         self._last_divergence = 0.0
         #: the standard error the search uses (the learner sets se_form or se_form_improved before each search)
         self.se_form = config.se_form
+        #: R_worst, where the objective counts the uncovered trajectories at it (objective_coverage; set by the
+        #: learner before each search), else None
+        self.worst: float | None = None
 
     def estimator(self, memory: TrialMemory) -> ReturnEstimator:
         est = super().estimator(memory)
@@ -439,7 +461,15 @@ class PessimisticSearch(ESSSearch):
 
     def objective(self, e: Estimate) -> np.ndarray:
         with np.errstate(divide="ignore"):
-            return e.u_hat - self.config.lcb_lambda * e.se
+            return self.value(e) - self.config.lcb_lambda * e.se
+
+    def value(self, e: Estimate) -> np.ndarray:
+        """The estimate of U the objective bounds, shape (K,): U_hat, or with :attr:`worst` set, U_cov =
+        c~ U_hat + (1 - c~) R_worst, c~ = min(1, e.coverage) (:meth:`TrustRegionISPSLearner.covered_bound`)."""
+        if self.worst is None:
+            return e.u_hat
+        c = np.minimum(e.coverage, 1.0)
+        return c * e.u_hat + (1.0 - c) * self.worst
 
     def divergence(self, est, theta: np.ndarray) -> float:
         """D(theta) from the current ascent's start (nats), and the log weights log w(theta) of shape (N,)."""
@@ -677,10 +707,13 @@ class TrustRegionISPSLearner(Learner):
                 return Proposal(theta, self.config.trials_per_iteration, d)
         div = float(self.search.divergence(est, result.theta)[0]) if result.inner_iterations else 0.0
         d["gp_replicate_next"] = float(self._replicate)
-        self._last = (np.array(result.theta), float(result.u_hat), div)
+        predicted = float(result.u_hat)
+        if self.search.worst is not None:  # objective_coverage: the estimate the step maximised a bound of
+            predicted = float(self.search.value(est.evaluate(result.theta))[0])
+        self._last = (np.array(result.theta), predicted, div)
         self._last_refining = refine
         self._last_step = np.array(result.theta)
-        d.update({"global_step": 0.0, "predicted": float(result.u_hat), "tr_divergence": div})
+        d.update({"global_step": 0.0, "predicted": predicted, "tr_divergence": div})
         return Proposal(result.theta, self.config.trials_per_iteration, d)
 
     def recommend(self, memory: TrialMemory) -> Proposal:
@@ -731,12 +764,10 @@ class TrustRegionISPSLearner(Learner):
         """
         est = self.search.estimator(memory)
         thetas = np.atleast_2d(np.asarray(thetas, float))
-        u_hat, se = np.empty(len(thetas)), np.empty(len(thetas))
+        u_hat, se, coverage = np.empty(len(thetas)), np.empty(len(thetas)), np.empty(len(thetas))
         for k, theta in enumerate(thetas):  # one at a time: the baseline's buffers grow with K x T x N
             e = est.evaluate(theta)
-            u_hat[k], se[k] = e.u_hat[0], e.se[0]
-        log_w = est.log_weights(thetas)  # (K, N)
-        coverage = np.exp(special.logsumexp(log_w, axis=1) - np.log(log_w.shape[1]))
+            u_hat[k], se[k], coverage[k] = e.u_hat[0], e.se[0], e.coverage[0]
         worst = self.worst_return(memory)
         if worst is None:
             return u_hat, se, coverage, u_hat
@@ -782,6 +813,7 @@ class TrustRegionISPSLearner(Learner):
         improved = self.improved(memory)
         cfg = self.config
         self.search.se_form = cfg.se_form_improved if improved else cfg.se_form
+        self.search.worst = self.worst_return(memory) if cfg.objective_coverage and memory.n_trials else None
         return improved
 
     def improved(self, memory: TrialMemory) -> bool:
@@ -966,9 +998,10 @@ class TrustRegionISPSLearner(Learner):
             self._failures += 1
             if self._failures >= 2:
                 smallest = self.region <= cfg.gp_region_min
-                if smallest and cfg.gp_restart_unimproved and not improved:
+                poor = not improved or (cfg.gp_restart_poor and self.escape_allowed(memory))
+                if smallest and cfg.gp_restart_unimproved and poor:
                     self.region, self._failures = cfg.gp_region_max, 0  # TuRBO's restart, for a run still at its start
-                    return
+                    return  # (or, gp_restart_poor, one whose best is still low in the return's range)
                 if smallest and cfg.gp_replicate:
                     self._replicate = True
                 self.region, self._failures = max(self.region / 2, cfg.gp_region_min), 0
@@ -986,7 +1019,9 @@ class TrustRegionISPSLearner(Learner):
         low, high = search_box(cfg.box_scale, memory.testbed, thetas[0])
         low, high = np.minimum(low, thetas.min(axis=0)), np.maximum(high, thetas.max(axis=0))
         rng = np.random.default_rng([self.seed, len(thetas)])
-        gp = PolicyGP(low, high).fit(thetas, means, sems, rng, plugin=cfg.gp_plugin if plugin is None else plugin)
+        upper = return_upper_bound(memory.testbed) if cfg.gp_clip_to_bound else None
+        gp = PolicyGP(low, high).fit(thetas, means, sems, rng, plugin=cfg.gp_plugin if plugin is None else plugin,
+                                     upper=upper)
         return gp, thetas, means, sems, rng
 
     def _global_step(self, memory: TrialMemory, region: float | None = None, plugin: bool | None = None):
@@ -1017,10 +1052,12 @@ class TrustRegionISPSLearner(Learner):
                                safe=safe)
         if theta is None:  # nothing safe in the region: no step (a pending replication waits for the next one)
             return None, float("nan"), 0.0, None
+        cap = np.inf if gp.upper is None else bound  # gp_clip_to_bound: no prediction above the bound
         rep = None
         if self._replicate and int(np.sum(np.all(thetas == incumbent, axis=1))) == 1:
-            rep = (np.array(incumbent), float(gp_means[b]))
-        return theta, float(gp.predict(theta)[0][0]), float(gp.sd * gp.expected_improvement(theta[None])[0]), rep
+            rep = (np.array(incumbent), float(min(gp_means[b], cap)))
+        return (theta, float(min(gp.predict(theta)[0][0], cap)), float(gp.sd * gp.expected_improvement(theta[None])[0]),
+                rep)
 
 
 def incumbent_index(predicted: np.ndarray, means: np.ndarray, sems: np.ndarray, z: float) -> int:
