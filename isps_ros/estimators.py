@@ -136,7 +136,13 @@ class MixtureCache:
 
 def log_ess(log_w: np.ndarray, axis: int = -1) -> np.ndarray:
     """log ESS = 2 logsumexp(log w) - logsumexp(2 log w)  (= log N/(1 + Var(w~)))."""
-    return 2.0 * logsumexp(log_w, axis=axis) - logsumexp(2.0 * log_w, axis=axis)
+    return log_ess_and_mean_weight(log_w, axis)[0]
+
+
+def log_ess_and_mean_weight(log_w: np.ndarray, axis: int = -1) -> tuple[np.ndarray, np.ndarray]:
+    """:func:`log_ess` and log((1/N) sum w), the log of the mean raw weight, from one logsumexp of log w."""
+    lse = logsumexp(log_w, axis=axis)
+    return 2.0 * lse - logsumexp(2.0 * log_w, axis=axis), lse - np.log(log_w.shape[axis])
 
 
 def normalized_weights(log_w: np.ndarray, axis: int = -1) -> np.ndarray:
@@ -423,8 +429,8 @@ class ReturnEstimator:
         log_w = self.mixture.log_p_policies - self._log_q_prefix[:, -1]
         w = normalized_weights(log_w, axis=-1)
         u = np.mean(w * self._se_returns, axis=-1) + self._u_offset
-        cov = np.exp(logsumexp(log_w, axis=-1) - np.log(log_w.shape[-1]))
-        return Estimate(u, np.exp(log_ess(log_w)), u, self._standard_error(w), cov)
+        log_e, log_c = log_ess_and_mean_weight(log_w)
+        return Estimate(u, np.exp(log_e), u, self._standard_error(w), np.exp(log_c))
 
     def ess(self, theta: np.ndarray) -> np.ndarray:
         """ESS(theta) = N / (1 + Var(w~)) (Section 5), shape (K,) or scalar."""
@@ -496,14 +502,14 @@ class ReturnEstimator:
         cfg = self.config
         log_w_prefix = self._log_w_tm(batch)  # (K, T, N)
         log_w = log_w_prefix[:, -1, :]
-        ess = np.exp(log_ess(log_w))
+        log_e, log_c = log_ess_and_mean_weight(log_w)
+        ess, cov = np.exp(log_e), np.exp(log_c)
         w_traj = normalized_weights(log_w, axis=-1)
         if self.se_form == "per_decision":
             se = self._standard_error_per_decision(w_traj, normalized_weights(log_w_prefix, axis=-1))
         else:
             se = self._standard_error(w_traj)
         N = log_w.shape[1]
-        cov = np.exp(logsumexp(log_w, axis=-1) - np.log(N))
         if cfg.estimate == "trajectory":
             w = _weights(log_w, cfg.weighting)  # (K, N)
             h = np.broadcast_to(self._returns, w.shape)
