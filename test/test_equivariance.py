@@ -83,9 +83,12 @@ def test_registered_estimators_are_covered():
     assert {("trajectory", 1), ("per_decision", 0), ("per_decision", 1), ("per_decision", 2)} <= forms
 
 
+@pytest.mark.parametrize("kind", ["recommend", "objective-worst", "objective-last"])
 @pytest.mark.parametrize("testbed", ["cartpole", "acrobot"])
-def test_the_final_policys_covered_bound_moves_with_the_rewards_and_their_bound(monkeypatch, testbed):
-    # U_cov = c~ U_hat + (1 - c~) b L: with the step reward's lower bound b shifted and scaled as the rewards are
+def test_the_coverage_counted_estimates_move_with_the_rewards_and_their_bound(monkeypatch, testbed, kind):
+    # U_cov = c~ U_hat + (1 - c~) F: the final policy's covered bound and objective_coverage's objective, F = b L
+    # with the step reward's lower bound b shifted and scaled as the rewards are, or (coverage_fill "last") the
+    # last policy's mean return; both move as U does, and the final policy's standard error scales with it
     from isps_ros.learners import isps
 
     policy = testbeds.make(testbed).policy
@@ -97,12 +100,16 @@ def test_the_final_policys_covered_bound_moves_with_the_rewards_and_their_bound(
     def bound(shift=0.0, scale=1.0):
         mem = _memory(testbed, shift=shift, scale=scale)
         monkeypatch.setattr(isps, "step_reward_lower_bound", lambda name: scale * b + shift)
-        learner = isps.TrustRegionISPSLearner(policy, make_config("isps"), np.random.default_rng(0))
+        fields = {} if kind == "recommend" else dict(objective_coverage=True, coverage_fill=kind.split("-")[1])
+        learner = isps.TrustRegionISPSLearner(policy, make_config("isps", **fields), np.random.default_rng(0))
         learner._prepare_search(mem)
-        return learner.covered_bound(mem, thetas)
+        if kind == "recommend":
+            return learner.covered_bound(mem, thetas)
+        e = learner.search.estimator(mem).evaluate(thetas)
+        return learner.search.value(e), e.se, e.coverage, e.u_hat
 
-    u0, se0, c0, _ = bound()
-    assert np.any(c0 < 1.0), "some theta is off the data: the bound is tested where it binds"
+    u0, se0, c0, uh0 = bound()
+    assert np.any(c0 < 1.0) and not np.allclose(u0, uh0), "some theta is off the data: the fill binds"
     scale_of_u = np.maximum(1.0, np.abs(u0))
     for c in (-1.0, 7.5):
         u, se, cov, _ = bound(shift=c)

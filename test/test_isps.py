@@ -1195,7 +1195,7 @@ def test_objective_coverage_bounds_u_cov_and_predicts_it(on):
     cfg = make_config("isps", objective_coverage=on, explore_below=-1e9)
     learner = TrustRegionISPSLearner(make("cartpole").policy, cfg, np.random.default_rng(0))
     learner._prepare_search(mem)
-    assert (learner.search.worst is not None) == on
+    assert (learner.search.fill is not None) == on
     far = theta0 + np.array([0.5, 0.5, 3.0, 0.5, -0.5])
     est = learner.search.estimator(mem)
     e = est.evaluate(np.vstack([theta0, far]))
@@ -1208,6 +1208,34 @@ def test_objective_coverage_bounds_u_cov_and_predicts_it(on):
     u_cov_p, _, _, u_hat_p = learner.covered_bound(mem, p.theta[None])
     assert p.diagnostics["predicted"] == pytest.approx((u_cov_p if on else u_hat_p)[0], rel=1e-9)
     assert learner._last[1] == p.diagnostics["predicted"]  # the trust region is calibrated on the same value
+
+
+def test_coverage_fill_last_counts_the_uncovered_trajectories_at_the_last_policys_mean():
+    theta0 = np.array([1.0, 2.0, 25.0, 4.0, 2.0])
+    theta1 = theta0 + np.array([0.2, 0.2, 1.0, 0.2, -0.3])
+    mem = _cartpole_memory([theta0, theta1])
+    cfg = make_config("isps", objective_coverage=True, coverage_fill="last", explore_below=-1e9)
+    learner = TrustRegionISPSLearner(make("cartpole").policy, cfg, np.random.default_rng(0))
+    learner._prepare_search(mem)
+    R = mem.returns(cfg.gamma)
+    idx = mem.arrays().policy_index
+    last = float(np.mean(R[idx == 1]))  # the second policy's trials, by brute force
+    assert learner.search.fill == pytest.approx(last, rel=1e-12)
+    assert last != pytest.approx(float(np.mean(R[idx == 0])))  # the first policy's mean would be another answer
+    far = theta0 + np.array([0.5, 0.5, 3.0, 0.5, -0.5])
+    e = learner.search.estimator(mem).evaluate(np.vstack([theta1, far]))
+    c = np.minimum(e.coverage, 1.0)
+    assert c[1] < 1.0
+    np.testing.assert_allclose(learner.search.value(e), c * e.u_hat + (1.0 - c) * last, rtol=1e-12)
+    # needs no reward bound: on LQR the fill is the last policy's mean too
+    lqr = _lqr_memory([THETA0, THETA0 + 0.05])
+    lq = TrustRegionISPSLearner(TB.policy, make_config("isps", objective_coverage=True, coverage_fill="last"),
+                                np.random.default_rng(0))
+    lq._prepare_search(lqr)
+    R, idx = lqr.returns(lq.config.gamma), lqr.arrays().policy_index
+    assert lq.search.fill == pytest.approx(float(np.mean(R[idx == idx[-1]])), rel=1e-12)
+    with pytest.raises(ValueError, match="coverage_fill"):
+        make_config("isps", coverage_fill="best")
 
 
 def test_recommend_coverage_changes_nothing_where_no_reward_bound_is_known():

@@ -181,6 +181,8 @@ control variate's term included, clipped to the step rewards' range), ``gp_clip_
 expected improvement that of min(f, U_max), its prediction capped at U_max) and ``objective_coverage`` (the
 local search bounds U_cov, :meth:`TrustRegionISPSLearner.covered_bound`, instead of U_hat).  The last brings
 acrobot's optimism within a batch's standard error and costs cartpole, whose good steps also leave the data.
+``coverage_fill`` "last" (session 29) counts the uncovered share at the last policy's mean return instead of
+R_worst; the shrunk gains hand the proposals to the GP step and cost LQR and cartpole.
 
 The estimate carries a state-value control variate (``state_baseline``, on since session 24; ``ours``
 keeps the paper's estimate): a fitted V_t(s_t) subtracted from the per-decision estimate with the
@@ -369,6 +371,10 @@ class ISPSConfig(SearchConfig):
     #: the trajectories the memory does not cover at the worst return (no effect where the testbed declares
     #: no step_reward_lower_bound; session 28)
     objective_coverage: bool = False
+    #: what objective_coverage counts the uncovered trajectories at: "worst" (R_worst, the testbed's bound) or
+    #: "last" (the mean return of the policy run last: a step away from the data is credited with c~ of its
+    #: estimated gain over the robot's current policy; needs no reward bound; session 29)
+    coverage_fill: str = "worst"
 
     #: step direction in the trust region: "natural" (F^-1 g, F the trajectory Fisher information at the
     #: ascent's start; first trial step on the KL boundary) or "gradient" (steepest ascent in parameter units)
@@ -386,6 +392,8 @@ class ISPSConfig(SearchConfig):
                 raise ValueError(f"{name} must be one of {ReturnEstimator.SE_FORMS}, got {form!r}")
             if form == "per_decision" and self.estimate != "per_decision":
                 raise ValueError(f"{name} 'per_decision' needs estimate 'per_decision'")
+        if self.coverage_fill not in ("worst", "last"):
+            raise ValueError(f"coverage_fill must be 'worst' or 'last', got {self.coverage_fill!r}")
         if self.tr_metric not in ("natural", "gradient"):
             raise ValueError(f"tr_metric must be 'natural' or 'gradient', got {self.tr_metric!r}")
         if not self.tr_boundary > 0:
@@ -450,9 +458,9 @@ class PessimisticSearch(ESSSearch):
         self._last_divergence = 0.0
         #: the standard error the search uses (the learner sets se_form or se_form_improved before each search)
         self.se_form = config.se_form
-        #: R_worst, where the objective counts the uncovered trajectories at it (objective_coverage; set by the
-        #: learner before each search), else None
-        self.worst: float | None = None
+        #: the return the objective counts the uncovered trajectories at (objective_coverage: R_worst or the last
+        #: policy's mean, coverage_fill; set by the learner before each search), else None
+        self.fill: float | None = None
 
     def estimator(self, memory: TrialMemory) -> ReturnEstimator:
         est = super().estimator(memory)
@@ -464,12 +472,12 @@ class PessimisticSearch(ESSSearch):
             return self.value(e) - self.config.lcb_lambda * e.se
 
     def value(self, e: Estimate) -> np.ndarray:
-        """The estimate of U the objective bounds, shape (K,): U_hat, or with :attr:`worst` set, U_cov =
-        c~ U_hat + (1 - c~) R_worst, c~ = min(1, e.coverage) (:meth:`TrustRegionISPSLearner.covered_bound`)."""
-        if self.worst is None:
+        """The estimate of U the objective bounds, shape (K,): U_hat, or with :attr:`fill` F set, U_cov =
+        c~ U_hat + (1 - c~) F, c~ = min(1, e.coverage) (:meth:`TrustRegionISPSLearner.covered_bound`)."""
+        if self.fill is None:
             return e.u_hat
         c = np.minimum(e.coverage, 1.0)
-        return c * e.u_hat + (1.0 - c) * self.worst
+        return c * e.u_hat + (1.0 - c) * self.fill
 
     def divergence(self, est, theta: np.ndarray) -> float:
         """D(theta) from the current ascent's start (nats), and the log weights log w(theta) of shape (N,)."""
@@ -708,7 +716,7 @@ class TrustRegionISPSLearner(Learner):
         div = float(self.search.divergence(est, result.theta)[0]) if result.inner_iterations else 0.0
         d["gp_replicate_next"] = float(self._replicate)
         predicted = float(result.u_hat)
-        if self.search.worst is not None:  # objective_coverage: the estimate the step maximised a bound of
+        if self.search.fill is not None:  # objective_coverage: the estimate the step maximised a bound of
             predicted = float(self.search.value(est.evaluate(result.theta))[0])
         self._last = (np.array(result.theta), predicted, div)
         self._last_refining = refine
@@ -813,8 +821,17 @@ class TrustRegionISPSLearner(Learner):
         improved = self.improved(memory)
         cfg = self.config
         self.search.se_form = cfg.se_form_improved if improved else cfg.se_form
-        self.search.worst = self.worst_return(memory) if cfg.objective_coverage and memory.n_trials else None
+        self.search.fill = self.coverage_fill(memory) if cfg.objective_coverage and memory.n_trials else None
         return improved
+
+    def coverage_fill(self, memory: TrialMemory) -> float | None:
+        """The return ``objective_coverage`` counts the uncovered trajectories at: R_worst (:meth:`worst_return`;
+        None where no bound is known) or, with ``coverage_fill`` "last", the mean return of the policy run last."""
+        if self.config.coverage_fill == "worst":
+            return self.worst_return(memory)
+        idx = memory.arrays().policy_index
+        R = memory.returns(self.config.gamma)
+        return float(np.mean(R[idx == idx[-1]]))
 
     def improved(self, memory: TrialMemory) -> bool:
         """Is the best past policy's mean return above the first policy's by more than ``tr_z`` standard errors,
