@@ -368,7 +368,11 @@ def _run_reproduce(args: argparse.Namespace, parser: argparse.ArgumentParser) ->
                               workers=args.workers, out=out, overrides=config_overrides(args),
                               testbed_options=options)
     t0 = time.perf_counter()
-    info = ex.reproduce(cfg, figures=args.figures or None)
+    try:
+        info = ex.reproduce(cfg, figures=args.figures or None, run=not args.no_run)
+    except FileNotFoundError as exc:
+        print(f"isps reproduce: error: {exc}", file=sys.stderr)
+        return 2
     print(f"reproduce: {len(info['ran'])} runs ran, {len(info['skipped'])} skipped (complete); "
           f"wall time {time.perf_counter() - t0:.1f} s")
     print(f"reproduce: runs in {out}; summary {info['summary']}; tables {info['results']}; "
@@ -398,6 +402,8 @@ def add_reproduce_parser(subparsers) -> argparse.ArgumentParser:
     p.add_argument("--workers", type=_positive_int, default=2, help="worker processes (default 2)")
     p.add_argument("--out", default="", help="directory of the run CSVs and results.md (default runs/reproduce)")
     p.add_argument("--figures", default="", help="directory of the PNGs and summary.csv (default: OUT)")
+    p.add_argument("--no-run", action="store_true",
+                   help="run nothing: write summary.csv, results.md and the figures from the run CSVs already in OUT")
     add_config_flags(p, exclude=("trials_per_iteration",))
     add_gym_flags(p)
     p.set_defaults(func=_run_reproduce, subparser=p)

@@ -646,17 +646,26 @@ def results_tables(summary: list[dict], at: Iterable[int] = REPORT_TRIALS) -> st
     return "\n".join(lines)
 
 
-def reproduce(cfg: ExperimentConfig, figures: str | None = None, log: Callable[[str], None] | None = None) -> dict:
+def reproduce(cfg: ExperimentConfig, figures: str | None = None, log: Callable[[str], None] | None = None,
+              run: bool = True) -> dict:
     """Grid + summary.csv + results.md (tables) + figures in ``figures`` (default ``cfg.out``).
 
     The summary, tables and figures cover every run CSV in ``cfg.out``, not only this
     grid's, so several grids run into one directory (e.g. all algorithms on three
     testbeds, a subset on acrobot) give one set of outputs.  Keep runs of other
-    protocols (iterations, overrides) in other directories.
+    protocols (iterations, overrides) in other directories.  With ``run`` False nothing
+    is run: the outputs summarise the CSVs already there (a grid assembled from several
+    directories, or runs whose config header predates options added since, which
+    :func:`is_complete` counts as stale).
     """
     from isps_ros import plots
 
-    info = run_grid(cfg, log)
+    if not run:
+        if not any(Path(cfg.out).glob("*.csv")):
+            raise FileNotFoundError(f"no run CSVs in {cfg.out} to summarise")
+        info = {"ran": [], "skipped": []}
+    else:
+        info = run_grid(cfg, log)
     runs = load_runs(cfg.out)  # every run in OUT: grids run one after another into OUT add up
     summary = summarise(runs)
     fig_dir = Path(figures or cfg.out)

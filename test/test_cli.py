@@ -73,6 +73,28 @@ def test_reproduce_without_matplotlib_is_one_error_line(tmp_path, monkeypatch, c
     assert not (tmp_path / "q").exists()  # nothing ran
 
 
+def test_reproduce_no_run_summarises_the_csvs_there_and_runs_nothing(tmp_path, capsys):
+    out = tmp_path / "g"
+    grid = ["reproduce", "--testbed", "lqr", "--algorithm", "gp", "--initial-policy", "0", "--iterations", "2",
+            "--out", str(out)]
+    assert main(grid) == 0
+    csv_path = out / "lqr__gp__p0__s0.csv"
+    lines = csv_path.read_text().splitlines()
+    header = json.loads(lines[0][2:])
+    header["config"].pop(sorted(header["config"])[0])  # as if recorded before an option was added: stale
+    stale = "# " + json.dumps(header) + "\n" + "\n".join(lines[1:]) + "\n"
+    csv_path.write_text(stale)
+    (out / "results.md").unlink()
+    capsys.readouterr()
+    assert main(grid + ["--no-run"]) == 0
+    assert "0 runs ran, 0 skipped" in capsys.readouterr().out
+    assert csv_path.read_text() == stale  # not rerun
+    assert "lqr" in (out / "results.md").read_text() and (out / "summary.csv").exists()
+    assert main(grid) == 0 and "1 runs ran" in capsys.readouterr().out  # it was stale: without --no-run, rerun
+    assert main(["reproduce", "--no-run", "--out", str(tmp_path / "empty")]) == 2
+    assert "no run CSVs" in capsys.readouterr().err
+
+
 def test_demo_uses_the_users_ros_domain_id():
     from isps_ros.demo import demo_domain
 
