@@ -554,26 +554,53 @@ def test_plugin_ei_is_over_the_best_posterior_mean_not_the_best_noisy_mean():
     assert plugin.expected_improvement(x)[0] > plain.expected_improvement(x)[0]
 
 
-@pytest.mark.parametrize("explore_harm", [2, None])  # None: the default, no stop (since session 8)
-def test_global_steps_stop_after_two_that_made_the_policy_worse_than_its_start(monkeypatch, explore_harm):
+@pytest.mark.parametrize("extra, improved, counted, stops", [
+    ({}, True, True, True),                                # the default (session 29): counted once improved
+    ({}, False, False, False),                             # ... and not before
+    ({"explore_harm": 0}, True, True, False),              # sessions 8-28: counted, never stops
+    ({"explore_harm_improved": False}, False, True, True),  # up to session 8: counted from the start
+])
+def test_global_steps_stop_after_two_that_made_the_policy_worse_than_its_start(monkeypatch, extra, improved,
+                                                                                counted, stops):
     start, unstable = THETA0, lqr_theta(-1.9, 0.5)  # |A + L| > 1: far worse than the start
     assert lqr_expected_return(unstable) < lqr_expected_return(start) - 10
-    extra = {} if explore_harm is None else {"explore_harm": explore_harm}
-    # the local step always stalls; no safe set, which would refuse the GP step next to unstable gains
-    cfg = make_config("isps", explore_below=1e9, gp_safe_fraction=0.0, **extra)
+    # the local step always stalls; no safe set, which would refuse the GP step next to unstable gains; no gate
+    # or refinement, which would refuse it once improved
+    cfg = make_config("isps", explore_below=1e9, gp_safe_fraction=0.0, explore_ei=0.0, gp_refine=False, **extra)
     learner = TrustRegionISPSLearner(TB.policy, cfg, np.random.default_rng(0))
-    monkeypatch.setattr(learner, "improved", lambda m: False)
+    monkeypatch.setattr(learner, "improved", lambda m: improved)
     mem = _lqr_memory([start])
     for k in range(2):
         learner._last_global = (np.array(unstable, float), float(np.mean(mem.returns())), 0.0)
         mem = _lqr_memory([start] + [unstable] * (k + 1))
         p = learner.propose(mem)
-        assert learner.harm == k + 1  # counted either way
-        assert p.diagnostics["gp_harm"] == k + 1
-        assert p.diagnostics["global_step"] == (1.0 if k == 0 or explore_harm is None else 0.0)
+        assert learner.harm == (k + 1 if counted else 0)
+        assert p.diagnostics["gp_harm"] == learner.harm
+        assert p.diagnostics["global_step"] == (0.0 if k == 1 and stops else 1.0)
     fresh = make_learner("isps", TB.policy, np.random.default_rng(0))
     fresh.restore({"gp_harm": 2.0, "gp_region": 0.1})
     assert fresh.harm == 2
+
+
+@pytest.mark.parametrize("deficit, fraction, only_improved, improved, harmful", [
+    (30.0, 0.0, False, False, True),    # 30 below a start of -200 +- 2: significant, so harmful (the default rule)
+    (2.5, 0.0, False, False, False),    # within 2 s.e. of the difference (2.83): never harmful
+    (15.0, 0.1, False, False, False),   # significant, but less than 10% of the start's distance 200 to the bound 0
+    (25.0, 0.1, False, False, True),    # significant and more than 10% of it
+    (25.0, 0.1, True, False, False),    # explore_harm_improved: not counted before the run has improved
+    (25.0, 0.1, True, True, True),      # ... and counted after
+])
+def test_a_global_step_is_harmful_by_significance_and_optionally_by_size_and_once_improved(
+        deficit, fraction, only_improved, improved, harmful):
+    cfg = make_config("isps", explore_harm_fraction=fraction, explore_harm_improved=only_improved)
+    learner = TrustRegionISPSLearner(make("cartpole").policy, cfg, np.random.default_rng(0))
+    mem = TrialMemory(testbed="cartpole")  # return_upper_bound("cartpole") is 0
+    assert learner.harmful(mem, -200.0 - deficit, 1.0, -200.0, 1.0, improved) is harmful
+    robot = TrialMemory(testbed=None)  # a robot's memory, no bound known: the fraction is not judged
+    want = bool(deficit > 2.0 * np.sqrt(2.0) and (improved or not only_improved))
+    assert learner.harmful(robot, -200.0 - deficit, 1.0, -200.0, 1.0, improved) is want
+    with pytest.raises(ValueError, match="explore_harm_fraction"):
+        make_config("isps", explore_harm_fraction=1.0)
 
 
 @pytest.mark.parametrize("improved, beat_by_se, region", [

@@ -90,13 +90,17 @@ and changes three things:
    deviations above the GP's mean everywhere in the region: mountain car's batches of
    identical -200s around a rare success) means the GP has nothing to explore, and the
    local step, whose importance weights do see the rare successes, is taken instead.
-   Optionally (``explore_harm``, off by default since session 8) no more global steps are
-   taken once that many have realised a mean below the first policy's by more than
-   ``tr_z`` standard errors.  On cartpole, whose starts' batches have standard errors of
-   2-9, small deficits count as significant: two exploratory batches 17 and 20 below a
-   failing start of -346.6 ended for good the exploration that finds the good region
-   (docs/results.md).  Why the fraction: a cartpole policy whose pole falls at step 20
-   scores about -380, and batches that fall a few steps later beat it by 4 at 2 standard
+   No more global steps are taken once ``explore_harm`` (2) of them, after the run has
+   improved (``explore_harm_improved``), realised a mean below the first policy's by more
+   than ``tr_z`` standard errors and by ``explore_harm_fraction`` (10%) of the first mean's
+   distance to the return's upper bound (session 29): exploration that has twice made the
+   robot materially worse than where it started stops, and the run refines locally.  The
+   stop counted from the start and by significance alone up to session 8, and was off in
+   sessions 8-28: on cartpole, whose starts' batches have standard errors of 2-9, small
+   deficits count as significant, and two exploratory batches 17 and 20 below a failing
+   start of -346.6 ended for good the exploration that finds the good region; that start
+   has not improved, and 20 is 6% of its distance to 0 (docs/results.md).  Why
+   ``improve_fraction``: a cartpole policy whose pole falls at step 20 scores about -380, and batches that fall a few steps later beat it by 4 at 2 standard
    errors.  With significance alone that counted as improved, and switched on the gate (and
    the tighter standard error) while every trial still failed; the GP step, whose expected
    improvement on such a plateau is about 1e-11, was then refused for the rest of the run
@@ -276,8 +280,15 @@ class ISPSConfig(SearchConfig):
     #: every later batch a later one (measured in session 21 and not adopted: docs/results.md)
     improve_pooled_start: bool = False
     #: stop taking global steps once this many of them realised a mean significantly (tr_z standard
-    #: errors) below the first policy's (0, the default: never stop; it kept failing cartpole starts failing)
-    explore_harm: int = 0
+    #: errors) below the first policy's (0: never stop, sessions 8-28: counted from the start and by significance
+    #: alone, it kept failing cartpole starts failing; 2 since session 29, with the next two fields)
+    explore_harm: int = 2
+    #: a global step counts towards explore_harm only where its deficit to the first policy's mean is also at
+    #: least this fraction of that mean's distance to the return's upper bound (as improve_fraction; ignored where
+    #: no bound is known; 0: significance alone; session 29)
+    explore_harm_fraction: float = 0.1
+    #: a global step counts towards explore_harm only once the run has improved on its first policy (session 29)
+    explore_harm_improved: bool = True
     #: the global step's box: the testbed's pool box widened this many times (see isps_ros.surrogate.search_box)
     box_scale: float = 2.0
     #: once the run has improved (explore_gate), the global step's region grows only after a step whose mean beat
@@ -432,6 +443,8 @@ class ISPSConfig(SearchConfig):
             raise ValueError(f"guard_max_wait must be an integer >= 1, got {self.guard_max_wait!r}")
         if int(self.guard_confirm) != self.guard_confirm or self.guard_confirm < 0:
             raise ValueError(f"guard_confirm must be an integer >= 0, got {self.guard_confirm!r}")
+        if not 0 <= self.explore_harm_fraction < 1:
+            raise ValueError(f"explore_harm_fraction must lie in [0, 1), got {self.explore_harm_fraction!r}")
         if not 0 <= self.improve_fraction < 1:
             raise ValueError(f"improve_fraction must lie in [0, 1), got {self.improve_fraction!r}")
 
@@ -1004,10 +1017,10 @@ class TrustRegionISPSLearner(Learner):
             return
         self._last_global = None
         cfg = self.config
-        if means[hit[0]] < means[0] - cfg.tr_z * np.hypot(sems[hit[0]], sems[0]):
+        improved = self.improved(memory)
+        if self.harmful(memory, means[hit[0]], sems[hit[0]], means[0], sems[0], improved):
             self.harm += 1
         beat = means[hit[0]] - best_before
-        improved = self.improved(memory)
         grow_z = cfg.gp_grow_z if self.gated(improved) else 0.0
         if beat > grow_z * np.hypot(sems[hit[0]], best_se):
             self.region, self._failures = min(2 * self.region, cfg.gp_region_max), 0
@@ -1022,6 +1035,22 @@ class TrustRegionISPSLearner(Learner):
                 if smallest and cfg.gp_replicate:
                     self._replicate = True
                 self.region, self._failures = max(self.region / 2, cfg.gp_region_min), 0
+
+    def harmful(self, memory: TrialMemory, mean: float, se: float, m0: float, s0: float, improved: bool) -> bool:
+        """Does a global step whose batch has mean ``mean`` (standard error ``se``) count towards ``explore_harm``?
+
+        Its deficit to the first policy's mean m0 (standard error s0) exceeds ``tr_z`` standard errors of the
+        difference and (``explore_harm_fraction`` f) f (U_max - m0), where the return's upper bound U_max is known;
+        with ``explore_harm_improved``, only once the run has improved (``improved``, :meth:`improved`).
+        """
+        cfg = self.config
+        deficit = m0 - mean
+        if not deficit > cfg.tr_z * np.hypot(se, s0):
+            return False
+        if cfg.explore_harm_improved and not improved:
+            return False
+        bound = return_upper_bound(memory.testbed)
+        return bool(not cfg.explore_harm_fraction or bound is None or deficit >= cfg.explore_harm_fraction * (bound - m0))
 
     def fit_gp(self, memory: TrialMemory, plugin: bool | None = None):
         """The global step's GP over the past policies' mean returns (:meth:`policy_means`), in the search box
