@@ -100,9 +100,10 @@ and changes three things:
    deficits count as significant, and two exploratory batches 17 and 20 below a failing
    start of -346.6 ended for good the exploration that finds the good region; that start
    has not improved, and 20 is 6% of its distance to 0 (docs/results.md).  Why
-   ``improve_fraction``: a cartpole policy whose pole falls at step 20 scores about -380, and batches that fall a few steps later beat it by 4 at 2 standard
-   errors.  With significance alone that counted as improved, and switched on the gate (and
-   the tighter standard error) while every trial still failed; the GP step, whose expected
+   ``improve_fraction``: a cartpole policy whose pole falls at step 20 scores about -380,
+   and batches that fall a few steps later beat it by 4 at 2 standard errors.  With
+   significance alone that counted as improved, and switched on the gate (and the tighter
+   standard error) while every trial still failed; the GP step, whose expected
    improvement on such a plateau is about 1e-11, was then refused for the rest of the run
    (docs/results.md, session 11).
 
@@ -1050,7 +1051,8 @@ class TrustRegionISPSLearner(Learner):
         if cfg.explore_harm_improved and not improved:
             return False
         bound = return_upper_bound(memory.testbed)
-        return bool(not cfg.explore_harm_fraction or bound is None or deficit >= cfg.explore_harm_fraction * (bound - m0))
+        f = cfg.explore_harm_fraction
+        return bool(not f or bound is None or deficit >= f * (bound - m0))
 
     def fit_gp(self, memory: TrialMemory, plugin: bool | None = None):
         """The global step's GP over the past policies' mean returns (:meth:`policy_means`), in the search box
