@@ -656,17 +656,15 @@ def reproduce(cfg: ExperimentConfig, figures: str | None = None, log: Callable[[
     protocols (iterations, overrides) in other directories.  With ``run`` False nothing
     is run: the outputs summarise the CSVs already there (a grid assembled from several
     directories, or runs whose config header predates options added since, which
-    :func:`is_complete` counts as stale).
+    :func:`is_complete` counts as stale).  Raises FileNotFoundError where ``cfg.out`` then
+    holds no run CSV (``<testbed>__<algorithm>__p<K>__s<seed>.csv``).
     """
     from isps_ros import plots
 
-    if not run:
-        if not any(Path(cfg.out).glob("*.csv")):
-            raise FileNotFoundError(f"no run CSVs in {cfg.out} to summarise")
-        info = {"ran": [], "skipped": []}
-    else:
-        info = run_grid(cfg, log)
+    info = run_grid(cfg, log) if run else {"ran": [], "skipped": []}
     runs = load_runs(cfg.out)  # every run in OUT: grids run one after another into OUT add up
+    if not runs:
+        raise FileNotFoundError(f"no run CSVs in {cfg.out} to summarise")
     summary = summarise(runs)
     fig_dir = Path(figures or cfg.out)
     write_summary(fig_dir / "summary.csv", summary)

@@ -93,6 +93,11 @@ def test_reproduce_no_run_summarises_the_csvs_there_and_runs_nothing(tmp_path, c
     assert main(grid) == 0 and "1 runs ran" in capsys.readouterr().out  # it was stale: without --no-run, rerun
     assert main(["reproduce", "--no-run", "--out", str(tmp_path / "empty")]) == 2
     assert "no run CSVs" in capsys.readouterr().err
+    only_summary = tmp_path / "figs"
+    only_summary.mkdir()
+    (only_summary / "summary.csv").write_text((out / "summary.csv").read_text())  # a CSV, but not a run's
+    assert main(["reproduce", "--no-run", "--out", str(only_summary)]) == 2
+    assert "no run CSVs" in capsys.readouterr().err
 
 
 def test_demo_uses_the_users_ros_domain_id():

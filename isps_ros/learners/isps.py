@@ -488,10 +488,7 @@ class PessimisticSearch(ESSSearch):
     def value(self, e: Estimate) -> np.ndarray:
         """The estimate of U the objective bounds, shape (K,): U_hat, or with :attr:`fill` F set, U_cov =
         c~ U_hat + (1 - c~) F, c~ = min(1, e.coverage) (:meth:`TrustRegionISPSLearner.covered_bound`)."""
-        if self.fill is None:
-            return e.u_hat
-        c = np.minimum(e.coverage, 1.0)
-        return c * e.u_hat + (1.0 - c) * self.fill
+        return e.u_hat if self.fill is None else covered_value(e.u_hat, e.coverage, self.fill)
 
     def divergence(self, est, theta: np.ndarray) -> float:
         """D(theta) from the current ascent's start (nats), and the log weights log w(theta) of shape (N,)."""
@@ -793,8 +790,7 @@ class TrustRegionISPSLearner(Learner):
         worst = self.worst_return(memory)
         if worst is None:
             return u_hat, se, coverage, u_hat
-        c = np.minimum(coverage, 1.0)
-        return c * u_hat + (1.0 - c) * worst, se, coverage, u_hat
+        return covered_value(u_hat, coverage, worst), se, coverage, u_hat
 
     def worst_return(self, memory: TrialMemory) -> float | None:
         """R_worst = b sum_{t < L} gamma^t: the testbed's ``step_reward_lower_bound`` b over the memory's reward
@@ -1108,6 +1104,13 @@ class TrustRegionISPSLearner(Learner):
                 rep)
 
 
+def covered_value(u_hat: np.ndarray, coverage: np.ndarray, fill: float) -> np.ndarray:
+    """U_cov = c~ U_hat + (1 - c~) F, c~ = min(1, coverage): U_hat with the share of the policy's trajectories the
+    memory does not cover counted at the return F (shapes (K,); :meth:`TrustRegionISPSLearner.covered_bound`)."""
+    c = np.minimum(coverage, 1.0)
+    return c * u_hat + (1.0 - c) * fill
+
+
 def incumbent_index(predicted: np.ndarray, means: np.ndarray, sems: np.ndarray, z: float) -> int:
     """The past policy the GP step's region is centred on: the best GP mean, capped by the policy's own data.
 
@@ -1120,4 +1123,4 @@ def incumbent_index(predicted: np.ndarray, means: np.ndarray, sems: np.ndarray, 
     return int(np.argmax(np.minimum(predicted, means + z * sems)))
 
 
-__all__ = ["ISPSConfig", "TrustRegionISPSLearner", "PessimisticSearch", "incumbent_index"]
+__all__ = ["ISPSConfig", "TrustRegionISPSLearner", "PessimisticSearch", "covered_value", "incumbent_index"]
