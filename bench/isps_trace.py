@@ -10,7 +10,8 @@ policy, the count of harmful GP steps, the side of the GP step's region (a fract
 box) and the trust region's radius; then the prediction (``predicted``: U_hat for a local step, the GP's
 mean for a GP step) and the ESS at the policy run, and the no-worse guard's state (``guard_fallback``: the
 proposal re-ran the first policy; ``guard_strikes``; NaN where the guard is off) and whether the run only
-refined (``gp_refine``: no GP step was considered).  With ``--estimates`` each line also
+refined (``gp_refine``: no GP step was considered), and whether the GP step searched the whole box
+(``gp_escape``; NaN where no GP step was considered).  With ``--estimates`` each line also
 re-evaluates that policy on the memory before its batch: the plain trajectory estimate
 (weighted IS, no baseline: ``wis``) and the mean importance weight (``mean_w``, whose
 expectation is 1; below 1, part of the policy's trajectories lie where the memory has none).
@@ -36,7 +37,7 @@ from isps_ros.testbeds import make
 from isps_ros.trial import TrialMemory
 
 COLUMNS = ("global_step", "gp_ei", "start_se", "lcb_gain", "improved", "gp_harm", "gp_region", "tr_radius",
-           "predicted", "ess", "guard_fallback", "guard_strikes", "gp_refine")
+           "predicted", "ess", "guard_fallback", "guard_strikes", "gp_refine", "gp_escape")
 
 
 def trace(testbed: str, policy: int, seed: int, iterations: int, overrides: dict,

@@ -456,6 +456,44 @@ def test_gp_escape_searches_the_whole_box_where_the_gate_refuses_the_region(monk
         np.testing.assert_array_equal(p.theta, box_theta)
 
 
+@pytest.mark.parametrize("compare, region, region_ei, box_ei, searched, took_box", [
+    ("never", 0.025, 5.0, 50.0, False, False),     # the gate passes the region: the box is not searched
+    ("smallest", 0.1, 5.0, 50.0, False, False),    # the region is not at its smallest side
+    ("smallest", 0.025, 5.0, 50.0, True, True),    # at its smallest side, the box expects more: the box's step
+    ("smallest", 0.025, 5.0, 4.0, True, False),    # ... the box expects less: the region's step
+    ("always", 0.1, 5.0, 50.0, True, True),
+    ("always", 0.1, 1e-30, 1e-30, True, False),    # both fail the gate: the local step
+])
+def test_gp_escape_compare_takes_the_box_step_where_it_expects_more(monkeypatch, compare, region, region_ei, box_ei,
+                                                                    searched, took_box):
+    mem = _lqr_memory([THETA0])
+    cfg = make_config("isps", explore_ei=0.01, explore_below=1e9, gp_escape=True, gp_escape_below=1.0,
+                      gp_escape_compare=compare)
+    learner = TrustRegionISPSLearner(TB.policy, cfg, np.random.default_rng(0))
+    learner.region = region
+    region_theta, box_theta = np.array(THETA0, float) + 0.1, np.array(THETA0, float) - 3.0
+    calls = []
+
+    def fake_global_step(m, region=None, plugin=None):
+        calls.append(region)
+        return (region_theta, -1.0, region_ei, None) if region is None else (box_theta, -2.0, box_ei, None)
+
+    monkeypatch.setattr(learner, "_global_step", fake_global_step)
+    monkeypatch.setattr(learner, "improved", lambda m: True)
+    p = learner.propose(mem)
+    assert calls == ([None, cfg.gp_region_max] if searched else [None])
+    assert p.diagnostics["gp_escape"] == float(took_box)
+    gate = region_ei >= cfg.explore_ei * p.diagnostics["start_se"]
+    assert p.diagnostics["global_step"] == float(took_box or gate)
+    np.testing.assert_array_equal(p.theta, box_theta if took_box else region_theta if gate else p.theta)
+    assert p.diagnostics["gp_ei"] == (box_ei if took_box else region_ei)
+
+
+def test_gp_escape_compare_is_validated():
+    with pytest.raises(ValueError, match="gp_escape_compare"):
+        make_config("isps", gp_escape_compare="sometimes")
+
+
 @pytest.mark.parametrize("upper", [0.0, 50.0])
 @pytest.mark.parametrize("offset, allowed", [(+0.002, True), (-0.002, False)])
 def test_gp_escape_below_escapes_only_while_the_best_mean_is_low_in_the_return_range(monkeypatch, upper, offset,

@@ -137,6 +137,11 @@ runs that balance the pole with the cart far from the target (about -180 of [-40
 refine that plateau to the end while box-wide Bayesian optimisation found the better region;
 a good run (acrobot's best batches near 0, LQR with no known bound) never escapes, so the
 escape cannot send it to the box's unstable or falling policies (diagnostic ``gp_escape``).
+The gate alone does not free every such run: on its plateau the smallest region's steps keep an
+expected improvement of a few return units, pass the gate and realise nothing (cartpole policy 8
+seed 1: 22 of its last 25 proposals).  With ``gp_escape_compare`` "smallest" (session 30) the whole
+box is searched as well while the region is at its smallest side, and its step is taken where it
+expects the larger improvement.
 
 A run that has improved and whose best is good only refines (``gp_refine``, session 25): where the
 escape is not allowed (the best past mean above the bottom three quarters of the range, or no bound
@@ -330,6 +335,12 @@ class ISPSConfig(SearchConfig):
     #: a run whose best is still in the bottom of the range keeps searching the whole box, one whose best is
     #: good refines it (1: at any best, also where no bound is known; below 1 no escape where none is known)
     gp_escape_below: float = 0.75
+    #: where gp_escape_below allows the escape, search the whole box's safe set also where the gate passes the
+    #: region's step, and take the whole box's step where its expected improvement is the larger: "never" (only
+    #: where the gate refuses), "smallest" (while the region is at gp_region_min: a run on a plateau whose
+    #: smallest region keeps passing the gate, cartpole; session 30) or "always" (with gp_escape_plugin the two
+    #: expected improvements have different incumbents)
+    gp_escape_compare: str = "smallest"
     #: once the run has improved on its first policy (see improved) and its best is good -- where gp_escape_below
     #: no longer lets the escape search the whole box: the best past mean above the bottom gp_escape_below of the
     #: return's range, or anywhere where no bound is known -- and while the trust region is at least tr_radius,
@@ -428,6 +439,9 @@ class ISPSConfig(SearchConfig):
             raise ValueError(f"tr_z must be > 0, got {self.tr_z!r}")
         if not 0 <= self.gp_safe_fraction < np.inf:
             raise ValueError(f"gp_safe_fraction must be finite and >= 0, got {self.gp_safe_fraction!r}")
+        if self.gp_escape_compare not in ("never", "smallest", "always"):
+            raise ValueError(
+                f"gp_escape_compare must be 'never', 'smallest' or 'always', got {self.gp_escape_compare!r}")
         if self.gp_safe_reference not in ("lower_bound", "mean"):
             raise ValueError(f"gp_safe_reference must be 'lower_bound' or 'mean', got {self.gp_safe_reference!r}")
         if not 0 <= self.explore_ei < np.inf:
@@ -698,11 +712,14 @@ class TrustRegionISPSLearner(Learner):
             theta, predicted, ei, rep = self._global_step(memory)
             gated = self.gated(improved)
             escape = 0.0
-            if (self.config.gp_escape and gated and (theta is None or ei < self.config.explore_ei * se0)
+            refused = theta is None or ei < self.config.explore_ei * se0
+            compare = self.config.gp_escape_compare == "always" or (
+                self.config.gp_escape_compare == "smallest" and self.region <= self.config.gp_region_min)
+            if (self.config.gp_escape and gated and (refused or compare)
                     and self.escape_allowed(memory)):
                 t2, p2, ei2, _ = self._global_step(memory, region=self.config.gp_region_max,
                                                    plugin=self.config.gp_plugin or self.config.gp_escape_plugin)
-                if t2 is not None and ei2 >= self.config.explore_ei * se0:
+                if t2 is not None and ei2 >= self.config.explore_ei * se0 and (refused or ei2 > ei):
                     theta, predicted, ei, rep, escape = t2, p2, ei2, None, 1.0
             d["gp_escape"] = escape
             d.update({"gp_predicted": predicted, "gp_ei": ei,
