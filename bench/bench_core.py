@@ -16,7 +16,10 @@ the two so that machine load hits both alike; and isps once more with the per-de
 standard error throughout (``se_form`` "per_decision"), so that both of the standard errors
 isps uses (before and after a run has improved, ``se_form_improved``) are timed; and isps without
 the state-value control variate (``state_baseline``, on since session 24), whose fit every refresh of
-the estimator repeats; that refresh is also timed alone, without and with it.
+the estimator repeats; that refresh is also timed alone, without and with it.  Two more isps
+learners take the GP step's path: one considers the GP step at every proposal (``explore_below``
+1e9), the other also searches the whole box (``gp_escape_compare`` "always", the escape allowed
+at any best); each of their timed calls fits its GP afresh, as a proposal after a new batch does.
 
 Prints a Markdown table; results are copied into docs/benchmarks.md.
 """
@@ -105,12 +108,19 @@ def propose_ratio(testbed: str, n_trials: int = 500, repeats: int = 5) -> dict:
     learners["isps_pd"] = make_learner("isps", policy, np.random.default_rng(0), se_form="per_decision")
     # without the state-value control variate (on since session 24; its fit runs on every refresh)
     learners["isps_nosb"] = make_learner("isps", policy, np.random.default_rng(0), state_baseline=False)
+    # the path where isps considers the GP step (the local step gains less than explore_below standard errors),
+    # and where it also searches the whole box (gp_escape_compare, the escape allowed: gp_escape_below 1)
+    learners["isps_gp"] = make_learner("isps", policy, np.random.default_rng(0), explore_below=1e9)
+    learners["isps_box"] = make_learner("isps", policy, np.random.default_rng(0), explore_below=1e9,
+                                        explore_gate="always", gp_escape_below=1.0, gp_escape_compare="always")
     for lr in learners.values():
         lr.propose(mem)  # builds the mixture cache (once per new batch in a run, not per call)
     times = {a: [] for a in learners}
     last = {}
     for _ in range(repeats):
         for a, lr in learners.items():
+            if hasattr(lr, "_gp_fit"):
+                lr._gp_fit = None  # in a run each proposal has a new batch, so it fits its GP afresh
             t0 = time.perf_counter()
             last[a] = lr.propose(mem)
             times[a].append(time.perf_counter() - t0)
@@ -122,6 +132,8 @@ def propose_ratio(testbed: str, n_trials: int = 500, repeats: int = 5) -> dict:
             "se_per_decision": bool(d["isps"]["se_per_decision"]),
             "global_step": d["isps"].get("global_step", 0.0),
             "global_step_nosb": d["isps_nosb"].get("global_step", 0.0),
+            "isps_gp": med["isps_gp"], "ratio_gp": med["isps_gp"] / med["ours"],
+            "isps_box": med["isps_box"], "ratio_box": med["isps_box"] / med["ours"],
             **refresh_times(mem, policy, repeats),
             "steps": {a: (int(d[a]["inner_iterations"]), int(d[a]["evaluations"])) for a in d}}
 
@@ -162,8 +174,9 @@ def main(argv=None):
     print("| memory | N trials | ours propose (s, median of 5) | isps propose (s) | isps / ours | "
           "accepted steps / U_hat evaluations: ours, isps | isps took a GP step | isps's standard error | "
           "isps with the per-decision one throughout (s), / ours | isps without state_baseline (s), / ours, GP step | "
-          "estimator refresh (s): plain, state_baseline |")
-    print("|---|---|---|---|---|---|---|---|---|---|---|")
+          "estimator refresh (s): plain, state_baseline | isps considering the GP step (s), / ours | "
+          "... and searching the whole box too (s), / ours |")
+    print("|---|---|---|---|---|---|---|---|---|---|---|---|---|")
     for tb in (["acrobot"] if args.quick or args.isps else ["cartpole", "acrobot"]):
         r = propose_ratio(tb)
         st = r["steps"]
@@ -171,7 +184,8 @@ def main(argv=None):
               f"{st['ours'][0]} / {st['ours'][1]}, {st['isps'][0]} / {st['isps'][1]} | {'yes' if r['global_step'] else 'no'} | "
               f"{'per-decision' if r['se_per_decision'] else 'trajectory'} | {r['isps_pd']:.3f}, {r['ratio_pd']:.2f} | "
               f"{r['isps_nosb']:.3f}, {r['ratio_nosb']:.2f}, {'yes' if r['global_step_nosb'] else 'no'} | "
-              f"{r['refresh']:.3f}, {r['refresh_sb']:.3f} |")
+              f"{r['refresh']:.3f}, {r['refresh_sb']:.3f} | {r['isps_gp']:.3f}, {r['ratio_gp']:.2f} | "
+              f"{r['isps_box']:.3f}, {r['ratio_box']:.2f} |")
     print()
     if args.isps:
         return

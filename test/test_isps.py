@@ -1073,6 +1073,33 @@ def test_gp_clip_to_bound_caps_the_global_steps_prediction_at_the_return_bound(m
         assert predicted == -30.0 and raw > -30.0
 
 
+def test_fit_gp_reuses_its_fit_for_the_same_policies_with_the_same_numbers():
+    """The escape's box search after the region's, in one proposal, reuses the region's GP fit: the same GP and the
+    generator in the state the fit left, so both steps give what two fits would.  A new batch, or the other EI
+    incumbent (plugin), fits again."""
+    thetas = [THETA0, lqr_theta(-0.5, 0.3), lqr_theta(-0.3, 0.4)]
+    mem = _lqr_memory(thetas)
+    cfg = make_config("isps", gp_safe_fraction=0)
+
+    def fresh():
+        return TrustRegionISPSLearner(TB.policy, cfg, np.random.default_rng(0))
+
+    learner = fresh()
+    gp, *_, rng = learner.fit_gp(mem)
+    gp2, *_, rng2 = learner.fit_gp(mem)
+    assert gp2 is gp and rng2.bit_generator.state == rng.bit_generator.state
+    assert learner.fit_gp(mem, plugin=True)[0] is not gp  # the other incumbent: fitted again
+    # the region's step, then the box's, from one learner (the box's fit reused) and from two fresh ones (fitted)
+    cached = [learner._global_step(mem), learner._global_step(mem, region=1.0)]
+    fitted = [fresh()._global_step(mem), fresh()._global_step(mem, region=1.0)]
+    for a, b in zip(cached, fitted):
+        np.testing.assert_array_equal(a[0], b[0])
+        assert a[1:3] == b[1:3]
+    mem2 = _lqr_memory(thetas + [lqr_theta(-0.4, 0.35)])
+    assert learner.fit_gp(mem2)[0] is not gp  # a new batch: fitted again
+    np.testing.assert_array_equal(learner._global_step(mem2)[0], fresh()._global_step(mem2)[0])
+
+
 def test_gp_fast_paths_give_the_scipy_wrappers_numbers_bit_for_bit():
     # the likelihood loop builds K from differences computed once, calls LAPACK directly, and EI skips
     # scipy.stats' overhead: the same numbers to the bit, or every isps run would change (bench/bench_gp.py)

@@ -569,6 +569,8 @@ class TrustRegionISPSLearner(Learner):
         super().__init__(policy, config, rng)
         #: seed of the global step's generator (with the number of policies: deterministic given the memory)
         self.seed = int(rng.integers(0, 2**31 - 1))
+        #: the last fit of fit_gp: (its inputs, the GP, the state of its generator after the fit)
+        self._gp_fit: tuple | None = None
         self.search = PessimisticSearch(policy, config)
         #: side of the global step's region (fraction of the box), its failure count and last step
         self.region = float(config.gp_region)
@@ -1073,16 +1075,25 @@ class TrustRegionISPSLearner(Learner):
 
         Returns the fitted :class:`~isps_ros.surrogate.PolicyGP`, the policies' thetas (J, n), means (J,) and
         standard errors (J,), and the generator, ``[seed, J]``, that fitted it and that the step goes on using.
-        ``plugin`` replaces the config's ``gp_plugin``.
+        ``plugin`` replaces the config's ``gp_plugin``.  Asked again for the same policies' means (the escape's
+        search after the region's, in one proposal), it returns the same GP and a generator in the state the fit
+        left, without fitting again: the same numbers as a second fit, at a fraction of its cost.
         """
         cfg = self.config
         thetas, means, sems = self.policy_means(memory)
+        plugin = cfg.gp_plugin if plugin is None else bool(plugin)
+        upper = return_upper_bound(memory.testbed) if cfg.gp_clip_to_bound else None
+        key = (memory.testbed, plugin, upper, thetas.shape, thetas.tobytes(), means.tobytes(), sems.tobytes())
+        if self._gp_fit is not None and self._gp_fit[0] == key:
+            _, gp, state = self._gp_fit
+            rng = np.random.Generator(np.random.PCG64())
+            rng.bit_generator.state = state
+            return gp, thetas, means, sems, rng
         low, high = search_box(cfg.box_scale, memory.testbed, thetas[0])
         low, high = np.minimum(low, thetas.min(axis=0)), np.maximum(high, thetas.max(axis=0))
         rng = np.random.default_rng([self.seed, len(thetas)])
-        upper = return_upper_bound(memory.testbed) if cfg.gp_clip_to_bound else None
-        gp = PolicyGP(low, high).fit(thetas, means, sems, rng, plugin=cfg.gp_plugin if plugin is None else plugin,
-                                     upper=upper)
+        gp = PolicyGP(low, high).fit(thetas, means, sems, rng, plugin=plugin, upper=upper)
+        self._gp_fit = (key, gp, rng.bit_generator.state)
         return gp, thetas, means, sems, rng
 
     def _global_step(self, memory: TrialMemory, region: float | None = None, plugin: bool | None = None):
