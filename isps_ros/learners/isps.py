@@ -1086,8 +1086,8 @@ class TrustRegionISPSLearner(Learner):
         key = (memory.testbed, plugin, upper, thetas.shape, thetas.tobytes(), means.tobytes(), sems.tobytes())
         if self._gp_fit is not None and self._gp_fit[0] == key:
             _, gp, state = self._gp_fit
-            rng = np.random.Generator(np.random.PCG64())
-            rng.bit_generator.state = state
+            rng = np.random.default_rng([self.seed, len(thetas)])
+            rng.bit_generator.state = state  # where the fit left it
             return gp, thetas, means, sems, rng
         low, high = search_box(cfg.box_scale, memory.testbed, thetas[0])
         low, high = np.minimum(low, thetas.min(axis=0)), np.maximum(high, thetas.max(axis=0))
