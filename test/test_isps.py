@@ -485,7 +485,10 @@ def test_gp_escape_compare_takes_the_box_step_where_it_expects_more(monkeypatch,
     assert p.diagnostics["gp_escape"] == float(took_box)
     gate = region_ei >= cfg.explore_ei * p.diagnostics["start_se"]
     assert p.diagnostics["global_step"] == float(took_box or gate)
-    np.testing.assert_array_equal(p.theta, box_theta if took_box else region_theta if gate else p.theta)
+    if took_box or gate:
+        np.testing.assert_array_equal(p.theta, box_theta if took_box else region_theta)
+    else:  # the local step: neither GP step's theta
+        assert not np.array_equal(p.theta, box_theta) and not np.array_equal(p.theta, region_theta)
     assert p.diagnostics["gp_ei"] == (box_ei if took_box else region_ei)
 
 
